@@ -10,18 +10,18 @@ all in the base frame, J LOCAL_WORLD_ALIGNED at the TCP. Gravity is not included
 simulated backends add g(q). The actual pose and twist are the `ArmState`'s (what the backend
 measures, and what the recorder stores); J, M and C come from the Pinocchio model.
 
-Hot path (one `compute` per 1 kHz tick). One `computeAllTerms` on a zero-gravity copy of the
-model gives M, C dq (its `nle`, since g = 0) and the joint Jacobians; the dynamically
-consistent null-space term comes from Pinocchio's KKT solver: `forwardDynamics(tau_in, J, 0,
-mu)` on the same data factorises M and solves with [[M, J^T], [J, -mu I]], and its contact
-force is lambda = -Lambda J M^-1 (tau_in - C dq) = -Jbar^T tau_0 for tau_in = tau_0 + C dq, so
-N^T tau_0 = tau_0 + J^T lambda and tau = J^T (F_c + lambda) + tau_in. `mu` (`singular_damping`)
-regularises Lambda near singularities. The 3- and 6-vector algebra (errors, Algorithm 1,
-F_c, safety) is done on Python floats, which beats a numpy call per operation at this size;
-the numpy work per tick is tau_in = W [q; dq; C dq; 1] (one product on a preallocated stack)
-and J^T (F_c + lambda), all into preallocated buffers; `data.nle` and `data.lambda_c` are read
-through live views, never copied. Nothing per tick builds a dataclass: `diagnostics()` builds
-the frozen snapshot on demand, at the publishing rate.
+Hot path (one `compute` per 1 kHz tick): two Pinocchio calls and one compiled call.
+`computeAllTerms` on a zero-gravity copy of the model gives M, C dq (its `nle`, since g = 0)
+and the joint Jacobians, `getFrameJacobian` the TCP Jacobian; then `_kernel.tick` (numba) does
+the rest on flat arrays: the pose and twist errors, the stiffness law's step (Algorithm 1 for
+the built-in laws), error clipping, F_c, the posture torque, the null-space projection from
+Cholesky factorisations of M and J M^-1 J^T + mu I (`mu` = `singular_damping` regularises
+Lambda near singularities), J^T (F_c + lambda) and the torque limiter, into preallocated
+buffers. `data.M` and `data.nle` are read through live views (eigenpy maps the Eigen storage),
+never copied; the state goes in as the ArmState's own block when the backend built it with
+`ArmState._from_engine` (one copy otherwise). Only a new target object (50 Hz, not 1 kHz) runs
+Python checks (`TargetGuard`). Nothing per tick builds a dataclass: `diagnostics()` builds the
+frozen snapshot on demand, at the publishing rate.
 """
 
 from __future__ import annotations
@@ -34,7 +34,8 @@ import numpy as np
 
 from impact_hal import geometry
 from impact_hal.config import ControllerConfig, SafetyConfig
-from impact_hal.control.safety import Counters, Rejection, SafetyCounters, TargetGuard, TorqueLimiter, clip_error
+from impact_hal.control import _kernel as kern
+from impact_hal.control.safety import Counters, Rejection, SafetyCounters, TargetGuard, clip_error, count_torque_flags
 from impact_hal.control.stiffness import FixedStiffness, StiffnessLaw
 from impact_hal.model import RobotModel
 from impact_hal.types import ArmState, ImpedanceTarget, RobotSpec, Wrench
@@ -151,36 +152,43 @@ class CartesianImpedanceController:
         self.singular_damping = float(singular_damping)
         self._max_pos_err = safety.max_position_error
         self._max_rot_err = safety.max_orientation_error
-        self._max_rot_err2 = safety.max_orientation_error**2
-        self._clip_norm = error_clip == "norm"
         self._guard = TargetGuard(safety)
-        self._limiter = TorqueLimiter(spec.tau_max, safety.torque_rate_limit)
         self._counters = Counters()
-        self._q_home = spec.q_home.tolist()
         self._k_null = float(config.nullspace_stiffness)
         self._d_null = 2.0 * math.sqrt(self._k_null)
         n = spec.dof
-        self._zero6 = np.zeros(6)
-        self._fbuf = np.zeros(6)
-        # tau_in = W [q; dq; nle; 1] with W = [-K_null I, -D_null I, I, K_null q_home]
-        self._s = np.zeros(3 * n + 1)
-        self._s[-1] = 1.0
-        self._s_views = (self._s[:n], self._s[n : 2 * n], self._s[2 * n : 3 * n])
-        eye = np.eye(n)
-        self._w_post = np.hstack([-self._k_null * eye, -self._d_null * eye, eye, self._k_null * spec.q_home[:, None]])
-        self._tin = np.zeros(n)
-        self._add = np.add
-        # Live views of Pinocchio's data.nle and data.lambda_c (eigenpy returns arrays that map the
-        # Eigen storage; neither is reallocated while the sizes stay the same): no copy per tick.
+        if n > kern.NMAX:
+            raise ValueError(f"the compiled controller supports up to {kern.NMAX} joints, spec has {n}")
+        self._n = n
+        tau_max = np.asarray(spec.tau_max, dtype=np.float64)
+        if tau_max.shape != (n,) or not np.all(tau_max > 0.0):
+            raise ValueError("tau_max must be positive, one per joint")
+        if not safety.torque_rate_limit > 0.0:
+            raise ValueError(f"torque_rate_limit must be > 0, got {safety.torque_rate_limit}")
+        c = self._c = np.zeros(kern.C_SIZE)
+        c[kern.C_KNULL] = self._k_null
+        c[kern.C_DNULL] = self._d_null
+        c[kern.C_MAXP] = self._max_pos_err
+        c[kern.C_MAXR] = self._max_rot_err
+        c[kern.C_CLIPNORM] = 1.0 if error_clip == "norm" else 0.0
+        c[kern.C_RATE] = safety.torque_rate_limit
+        c[kern.C_MU] = self.singular_damping
+        c[kern.C_QHOME : kern.C_QHOME + n] = spec.q_home
+        c[kern.C_TAUMAX : kern.C_TAUMAX + n] = tau_max
+        self._tau = c[kern.C_TAU : kern.C_TAU + n]  # the command: a view, overwritten every tick
+        self._dt = math.nan
+        self._nblk = 3 * n + 13
+        self._stage = np.zeros(self._nblk)  # the state block of an ArmState not built by a backend
+        self._stage_ro = self._stage.view()
+        self._stage_ro.setflags(write=False)
+        self._zero3 = np.zeros(3)
+        self._zero3.setflags(write=False)
+        self._tick = kern.tick
+        # Live views of Pinocchio's data.M and data.nle (eigenpy returns arrays that map the Eigen
+        # storage; neither is reallocated while the sizes stay the same): no copy per tick.
         pin.computeAllTerms(self._pmodel, self._pdata, spec.q_home, np.zeros(n))
-        jac0 = pin.getFrameJacobian(self._pmodel, self._pdata, self._fid, self._lwa)
-        pin.forwardDynamics(self._pmodel, self._pdata, np.zeros(n), jac0, np.zeros(6), singular_damping)
+        self._m = self._pdata.M
         self._nle = self._pdata.nle
-        self._lam = self._pdata.lambda_c
-        self._jtbuf = np.zeros(n)
-        self._ede = np.zeros(12)
-        self._fm = np.zeros(6)
-        self._tau = np.zeros(n)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -188,7 +196,7 @@ class CartesianImpedanceController:
     def reset(self) -> None:
         """Forget targets, counters and the last command; the next tick holds its current pose."""
         self.law.reset()
-        self._limiter.reset()
+        self._c[kern.C_PREV : kern.C_PREV + self._n] = 0.0  # the limiter ramps from zero
         self._counters.reset()
         self._target_obj: object = None
         self._xd: tuple[float, ...] | None = None  # desired position (tuple: its identity marks a new P)
@@ -199,11 +207,13 @@ class CartesianImpedanceController:
         self._idle = True  # no target accepted yet
         self._tstamp = 0.0  # stamp of the accepted target (for target_timeout)
         self._rejection = Rejection.NONE
-        self._e: list[float] = [0.0] * 6
-        self._F: list[float] = [0.0] * 6
+        c = self._c
+        for i in (kern.C_XD, kern.C_QD, kern.C_VD, kern.C_E, kern.C_DE, kern.C_F, kern.C_LAM):
+            c[i : i + 6] = 0.0
+        c[kern.C_QD + 3] = 1.0
+        c[kern.C_XERR] = 0.0
         self._stamp = 0.0
         self._tau[:] = 0.0
-        self._x_err = 0.0
 
     @property
     def holding(self) -> bool:
@@ -217,7 +227,7 @@ class CartesianImpedanceController:
     @property
     def x_err(self) -> float:
         """||X_err|| (m) of the last tick, before clipping: what the stiffness law saw."""
-        return self._x_err
+        return float(self._c[kern.C_XERR])
 
     @property
     def counters(self) -> SafetyCounters:
@@ -229,11 +239,20 @@ class CartesianImpedanceController:
 
     # ---------------------------------------------------------------- targets
 
+    def _set_target(self, xd: tuple[float, ...], qd: tuple[float, ...], vd: tuple[float, ...]) -> None:
+        """The target the tick tracks (Python copies for the checks, the kernel's in `_c`)."""
+        self._xd, self._qd, self._vd = xd, qd, vd
+        c = self._c
+        c[kern.C_XD : kern.C_XD + 3] = xd
+        c[kern.C_QD : kern.C_QD + 4] = qd
+        c[kern.C_VD : kern.C_VD + 6] = vd
+
     def _hold(self, why: Rejection) -> None:
         self._rejection = why
         self._holding = True
         self._active = self.hold_law
         self._vd = (0.0,) * 6
+        self._c[kern.C_VD : kern.C_VD + 6] = 0.0
 
     def _new_target(self, target: Any, pa: list[float], qa: list[float]) -> None:
         """Check a newly arrived target once; accept it or hold (rare path, not every tick)."""
@@ -279,7 +298,7 @@ class CartesianImpedanceController:
             else:
                 c.target_invalid += 1
             if self._xd is None:  # nothing accepted yet: hold where the arm is
-                self._xd, self._qd = tuple(pa), tuple(qa)
+                self._set_target(tuple(pa), tuple(qa), self._vd)
             self._hold(why)
             return
         stamp = getattr(target, "stamp", None)
@@ -291,9 +310,7 @@ class CartesianImpedanceController:
         qx, qy, qz, qw = quat
         qn = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         xd_prev = self._xd if self._xd is not None else tuple(pa)  # before any target: where the arm is
-        self._xd = tuple(pos)
-        self._qd = (qx / qn, qy / qn, qz / qn, qw / qn)
-        self._vd = tuple(twist)
+        self._set_target(tuple(pos), (qx / qn, qy / qn, qz / qn, qw / qn), tuple(twist))
         if self._holding or self._idle:
             self.law.restart(xd_prev)  # from the law's initial state (k_min), after a hold or at start
         self._holding = False
@@ -305,15 +322,12 @@ class CartesianImpedanceController:
 
     def compute(self, state: ArmState, target: Any, f_ext: Wrench | None, dt: float) -> np.ndarray:
         """One control tick: the torque command (gravity excluded) for `state` and `target`."""
-        pose = state.tcp_pose
-        pa = pose.position.tolist()
-        qa = pose.quaternion.tolist()
         if target is not self._target_obj:
-            self._new_target(target, pa, qa)
-        xd = self._xd
-        if xd is None:  # no target yet: hold the first pose seen
-            xd = self._xd = tuple(pa)
-            self._qd = tuple(qa)
+            pose = state.tcp_pose
+            self._new_target(target, pose.position.tolist(), pose.quaternion.tolist())
+        if self._xd is None:  # no target yet: hold the first pose seen
+            pose = state.tcp_pose
+            self._set_target(tuple(pose.position.tolist()), tuple(pose.quaternion.tolist()), self._vd)
         c = self._counters
         if self._holding:
             c.hold_ticks += 1
@@ -321,93 +335,53 @@ class CartesianImpedanceController:
             c.target_stale += 1
             self._hold(Rejection.STALE)
         law = self._active
-
-        pin = self._pin
-        pm, pd = self._pmodel, self._pdata
         q = state.q
         dq = state.dq
+        pin = self._pin
+        pm, pd = self._pmodel, self._pdata
         pin.computeAllTerms(pm, pd, q, dq)
         jac = pin.getFrameJacobian(pm, pd, self._fid, self._lwa)
-
-        # pose error e = [x_d - x_a; log(R_d R_a^T)] (orientation_error_quat, inlined), twist error de
-        x1, y1, z1, w1 = self._qd
-        x2, y2, z2, w2 = qa
-        x = x1 * w2 - w1 * x2 - y1 * z2 + z1 * y2
-        y = y1 * w2 - w1 * y2 + x1 * z2 - z1 * x2
-        z = z1 * w2 - w1 * z2 - x1 * y2 + y1 * x2
-        w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
-        if w < 0.0:
-            x, y, z, w = -x, -y, -z, -w
-        sn = math.sqrt(x * x + y * y + z * z)
-        k = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0 / w
-        e = [xd[0] - pa[0], xd[1] - pa[1], xd[2] - pa[2], k * x, k * y, k * z]
-        tw = state.tcp_twist
-        va = tw.linear.tolist()
-        wa = tw.angular.tolist()
-        vd = self._vd
-        de = [vd[0] - va[0], vd[1] - va[1], vd[2] - va[2], vd[3] - wa[0], vd[4] - wa[1], vd[5] - wa[2]]
-        if f_ext is None:
-            f_norm = 0.0
-        else:
-            f0, f1, f2 = f_ext.force.tolist()
-            f_norm = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
-
-        law.update(xd, e, de, f_norm, dt)  # Algorithm 1 sees the true (unclipped) error
-        ex, ey, ez = e[0], e[1], e[2]
-        x_err = math.sqrt(ex * ex + ey * ey + ez * ez)
-        self._x_err = x_err
-        if self._clip_norm:
-            if x_err > self._max_pos_err or k * k * (x * x + y * y + z * z) > self._max_rot_err2:
-                clip_error(e, self._max_pos_err, self._max_rot_err, "norm")
-                c.error_clipped += 1
-                ex, ey, ez = e[0], e[1], e[2]
-        elif clip_error(e, self._max_pos_err, self._max_rot_err, "axis"):
-            c.error_clipped += 1
-            ex, ey, ez = e[0], e[1], e[2]
-
-        # F_c = K_c e + D_c de
-        if law.modal:
-            p0, p1, p2 = law.p
-            kp, dp = law.k_perp, law.d_perp
-            dx, dy, dz = de[0], de[1], de[2]
-            sp = (law.k_par - kp) * (p0 * ex + p1 * ey + p2 * ez) + (law.d_par - dp) * (p0 * dx + p1 * dy + p2 * dz)
-            kr, dr = law.k_rot, law.d_rot
-            F = [
-                kp * ex + dp * dx + sp * p0,
-                kp * ey + dp * dy + sp * p1,
-                kp * ez + dp * dz + sp * p2,
-                kr * e[3] + dr * de[3],
-                kr * e[4] + dr * de[4],
-                kr * e[5] + dr * de[5],
-            ]
-        else:
-            self._ede[:] = e + de
-            F = np.dot(law.kd, self._ede, out=self._fm).tolist()
-
-        # tau_in = tau_0 + C dq = K_null (q_home - q) - D_null dq + nle: one product on [q; dq; nle; 1]
-        sq, sdq, snle = self._s_views
-        sq[...] = q
-        sdq[...] = dq
-        snle[...] = self._nle  # a live view of data.nle (eigenpy maps Eigen memory)
-        tin = self._tin
-        self._w_post.dot(self._s, tin)
-        # the dynamically consistent null-space projection, via the KKT solve (module docstring)
-        pin.forwardDynamics(pm, pd, tin, jac, self._zero6, self.singular_damping)
-        fb = self._fbuf
-        fb[:] = F
-        self._add(fb, self._lam, fb)  # F_c + lambda (self._lam: a live view of data.lambda_c)
-        jt = self._jtbuf
-        fb.dot(jac, jt)
-        limiter = self._limiter
-        out = limiter.apply(jt.tolist(), dt, c, tin.tolist())
-        if limiter.nonfinite and not self._holding:
-            self._hold(Rejection.NONFINITE_TORQUE)
-        self._e = e
-        self._F = F
+        blk = q.base
+        if blk is None or blk.shape[0] != self._nblk or dq.base is not blk or state.tcp_twist.angular.base is not blk:
+            blk = self._staged(state)
+        force = self._zero3 if f_ext is None else f_ext.force
+        buf = self._c
+        if dt != self._dt:
+            buf[kern.C_DT] = self._dt = dt
+        if law.kernel_kind == kern.LAW_EXTERNAL:
+            self._python_law_step(law, blk, force, dt)
+        elif buf[kern.C_SKIPLAW]:
+            buf[kern.C_SKIPLAW] = 0.0
+        flags = self._tick(blk, self._m, self._nle, jac, force, buf, law.s)
+        if flags:
+            count_torque_flags(c, flags)
+            if flags & kern.F_NONFINITE and not self._holding:
+                self._hold(Rejection.NONFINITE_TORQUE)
         self._stamp = state.stamp
-        tau = self._tau
-        tau[:] = out
-        return tau
+        return self._tau
+
+    def _staged(self, state: ArmState) -> np.ndarray:
+        """The state block of an ArmState whose arrays are not views of one engine block."""
+        n, st = self._n, self._stage
+        st[:n] = state.q
+        st[n : 2 * n] = state.dq
+        st[2 * n : 3 * n] = state.tau
+        i = 3 * n
+        st[i : i + 3] = state.tcp_pose.position
+        st[i + 3 : i + 7] = state.tcp_pose.quaternion
+        st[i + 7 : i + 10] = state.tcp_twist.linear
+        st[i + 10 : i + 13] = state.tcp_twist.angular
+        return self._stage_ro
+
+    def _python_law_step(self, law: StiffnessLaw, blk: np.ndarray, force: np.ndarray, dt: float) -> None:
+        """A law without a compiled step: its Python `update`, on this tick's errors."""
+        buf = self._c
+        f_norm = kern.errors(blk, force, buf)
+        e = buf[kern.C_E : kern.C_E + 6].tolist()
+        de = buf[kern.C_DE : kern.C_DE + 6].tolist()
+        assert self._xd is not None
+        law.update(self._xd, e, de, f_norm, dt)
+        buf[kern.C_SKIPLAW] = 1.0
 
     # ------------------------------------------------------------ diagnostics
 
@@ -416,7 +390,15 @@ class CartesianImpedanceController:
         law = self._active
         k, d = law.matrices()
         tank = getattr(law, "tank", None)
-        arrays = [k, d, law.basis(), np.array(self._e), np.array(self._F), self._tau.copy()]
+        c = self._c
+        arrays = [
+            k,
+            d,
+            law.basis(),
+            c[kern.C_E : kern.C_E + 6].copy(),
+            c[kern.C_F : kern.C_F + 6].copy(),
+            self._tau.copy(),
+        ]
         for a in arrays:
             a.flags.writeable = False
         k, d, u, e, f, tau = arrays
@@ -430,7 +412,7 @@ class CartesianImpedanceController:
             error=e,
             wrench=f,
             torque=tau,
-            x_err=self._x_err,
+            x_err=self.x_err,
             holding=self._holding,
             rejection=self._rejection.name,
             counters=self._counters.snapshot(),

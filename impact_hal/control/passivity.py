@@ -24,24 +24,61 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
+from impact_hal.control import _kernel as kern
+
 __all__ = ["EnergyTank"]
 
 
 class EnergyTank:
-    """A bounded energy store that pays for stiffness changes. Energies in J."""
+    """A bounded energy store that pays for stiffness changes. Energies in J.
+
+    The numbers live in a small float64 array (layout `_kernel.TANK_*`); a law that uses the tank
+    `bind`s it into the law's own state array, so the compiled tick updates the same numbers.
+    """
 
     def __init__(self, energy_max: float = 2.0, energy_init: float | None = None) -> None:
         if not energy_max > 0.0:
             raise ValueError(f"energy_max must be > 0, got {energy_max}")
-        self.energy_max = float(energy_max)
-        self.energy_init = self.energy_max if energy_init is None else float(energy_init)
-        if not 0.0 <= self.energy_init <= self.energy_max:
+        init = float(energy_max) if energy_init is None else float(energy_init)
+        if not 0.0 <= init <= energy_max:
             raise ValueError("energy_init must be within [0, energy_max]")
+        self._s = np.zeros(kern.TANK_SIZE)
+        self._o = 0
+        self._s[kern.TANK_MAX] = energy_max
+        self._s[kern.TANK_INIT] = init
         self.reset()
 
+    def bind(self, array: np.ndarray, offset: int) -> None:
+        """Move the tank's state into `array[offset:offset + 4]` (a law's state), keeping its values."""
+        array[offset : offset + kern.TANK_SIZE] = self._s[self._o : self._o + kern.TANK_SIZE]
+        self._s, self._o = array, offset
+
+    @property
+    def energy_max(self) -> float:
+        return float(self._s[self._o + kern.TANK_MAX])
+
+    @property
+    def energy_init(self) -> float:
+        return float(self._s[self._o + kern.TANK_INIT])
+
+    @property
+    def energy(self) -> float:
+        return float(self._s[self._o + kern.TANK_ENERGY])
+
+    @energy.setter
+    def energy(self, value: float) -> None:
+        self._s[self._o + kern.TANK_ENERGY] = value
+
+    @property
+    def refused(self) -> int:
+        """Ticks on which a stiffness change was cut."""
+        return int(self._s[self._o + kern.TANK_REFUSED])
+
     def reset(self) -> None:
-        self.energy = self.energy_init
-        self.refused = 0  # ticks on which a stiffness change was cut
+        self._s[self._o + kern.TANK_ENERGY] = self._s[self._o + kern.TANK_INIT]
+        self._s[self._o + kern.TANK_REFUSED] = 0.0
 
     def guard(
         self,
@@ -53,25 +90,35 @@ class EnergyTank:
         e: Sequence[float],
     ) -> float:
         """The k_st to apply instead of `k_new`: the largest <= k_new the tank can pay for."""
-        e0, e1, e2 = e[0], e[1], e[2]
-        pe_old = p_old[0] * e0 + p_old[1] * e1 + p_old[2] * e2
-        pe_new = p_new[0] * e0 + p_new[1] * e1 + p_new[2] * e2
-        v_old = (k_old - k_min) * pe_old * pe_old
-        s_new = pe_new * pe_new
-        injected = 0.5 * ((k_new - k_min) * s_new - v_old)
-        budget = self.energy if self.energy > 0.0 else 0.0
-        if injected > budget:
-            self.refused += 1
-            k_new = min(k_new, k_min + (v_old + 2.0 * budget) / s_new)  # s_new > 0 here
-            injected = budget
-        energy = self.energy - injected
-        self.energy = energy if energy < self.energy_max else self.energy_max
-        return k_new
+        return kern.tank_guard(
+            self._s,
+            self._o,
+            float(k_old),
+            float(p_old[0]),
+            float(p_old[1]),
+            float(p_old[2]),
+            float(k_new),
+            float(p_new[0]),
+            float(p_new[1]),
+            float(p_new[2]),
+            float(k_min),
+            float(e[0]),
+            float(e[1]),
+            float(e[2]),
+        )
 
     def dissipate(self, d_par: float, d_perp: float, p: Sequence[float], de: Sequence[float], dt: float) -> None:
         """Add the power dissipated by D_trans = d_perp I + (d_par - d_perp) p p^T over `dt`."""
-        de0, de1, de2 = de[0], de[1], de[2]
-        pd = p[0] * de0 + p[1] * de1 + p[2] * de2
-        power = d_perp * (de0 * de0 + de1 * de1 + de2 * de2) + (d_par - d_perp) * pd * pd
-        energy = self.energy + power * dt
-        self.energy = energy if energy < self.energy_max else self.energy_max
+        kern.tank_dissipate(
+            self._s,
+            self._o,
+            float(d_par),
+            float(d_perp),
+            float(p[0]),
+            float(p[1]),
+            float(p[2]),
+            float(de[0]),
+            float(de[1]),
+            float(de[2]),
+            float(dt),
+        )

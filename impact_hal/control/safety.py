@@ -11,8 +11,9 @@
   at `RobotSpec.tau_max`; a non-finite torque is never output (the previous command is ramped
   toward zero at the rate limit instead).
 
-Every event is counted in `SafetyCounters`. The per-tick parts work on Python floats: for
-7 joints that is faster than a chain of numpy calls, and it counts events for free.
+Every event is counted in `SafetyCounters`. The per-tick parts (error clipping, the torque
+limiter) run inside the controller's compiled tick (`_kernel.tick`); `clip_error` here is the
+plain reference the tests compare it with, and `TorqueLimiter` calls the compiled limiter.
 """
 
 from __future__ import annotations
@@ -21,10 +22,12 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
-from operator import add as _add
 from typing import Literal
 
+import numpy as np
+
 from impact_hal.config import SafetyConfig
+from impact_hal.control import _kernel as kern
 
 __all__ = [
     "Rejection",
@@ -190,7 +193,10 @@ def clip_error(
 
 class TorqueLimiter:
     """Rate limit (|tau - tau_prev| <= rate * dt, as libfranka's limitRate) then saturation at
-    +/- tau_max. Since tau_prev is itself within the limits, the result satisfies both."""
+    +/- tau_max. Since tau_prev is itself within the limits, the result satisfies both.
+
+    The rule is `_kernel.limit_torque`, the same compiled function the controller's tick ends with.
+    """
 
     def __init__(self, tau_max: Sequence[float], rate_limit: float) -> None:
         self.tau_max = [float(v) for v in tau_max]
@@ -199,62 +205,44 @@ class TorqueLimiter:
         if not rate_limit > 0.0:
             raise ValueError(f"rate_limit must be > 0, got {rate_limit}")
         self.rate_limit = float(rate_limit)
-        self.prev = [0.0] * len(self.tau_max)
+        self._tau_max = np.array(self.tau_max)
+        self._prev = np.zeros(len(self.tau_max))
         self.nonfinite = False  # the last requested torque was NaN/inf
+
+    @property
+    def prev(self) -> list[float]:
+        """The last command output (the next one is rate limited around it)."""
+        return self._prev.tolist()
 
     def reset(self, tau: Sequence[float] | None = None) -> None:
         """Forget the last command (the next one ramps from `tau`, default zero)."""
-        n = len(self.tau_max)
-        self.prev = (
-            [0.0] * n if tau is None else [min(m, max(-m, float(t))) for t, m in zip(tau, self.tau_max, strict=True)]
-        )
+        if tau is None:
+            self._prev[:] = 0.0
+        else:
+            self._prev[:] = np.clip(np.asarray(tau, dtype=np.float64), -self._tau_max, self._tau_max)
 
     def apply(self, tau: list[float], dt: float, counters: Counters, offset: list[float] | None = None) -> list[float]:
         """The command to send for the requested `tau` (+ `offset`, if given): lists of floats in,
-        a new list out.
-
-        Per tick (1 kHz): the common case, every joint within both limits, is one pass of chained
-        comparisons; the clipping pass and its counting run only when a joint is out.
-        """
+        a new list out."""
         n = len(self.tau_max)
         if len(tau) != n or (offset is not None and len(offset) != n):
             raise ValueError(f"expected {n} torques, got {len(tau)}" + ("" if offset is None else f" + {len(offset)}"))
-        prev = self.prev
-        step = self.rate_limit * dt
-        tau = list(map(_add, tau, offset)) if offset is not None else list(tau)  # lengths checked above
-        if not math.isfinite(sum(tau)):
-            self.nonfinite = True
-            counters.torque_nonfinite += 1
-            out = [p - (p if -step <= p <= step else (step if p > 0.0 else -step)) for p in prev]
-            self.prev = out
-            return out
-        self.nonfinite = False
-        tau_max = self.tau_max
-        for x, p, m in zip(tau, prev, tau_max, strict=False):  # strict=: lengths checked above
-            if not (p - step <= x <= p + step and -m <= x <= m):
-                break
-        else:
-            self.prev = tau
-            return tau
-        out = []
-        rate = sat = False
-        for x, p, m in zip(tau, prev, tau_max, strict=False):
-            if x > p + step:
-                x = p + step
-                rate = True
-            elif x < p - step:
-                x = p - step
-                rate = True
-            if x > m:
-                x = m
-                sat = True
-            elif x < -m:
-                x = -m
-                sat = True
-            out.append(x)
-        if rate:
-            counters.torque_rate_limited += 1
-        if sat:
-            counters.torque_saturated += 1
-        self.prev = out
-        return out
+        buf = np.array(tau, dtype=np.float64)
+        if offset is not None:
+            buf += np.asarray(offset, dtype=np.float64)
+        flags = kern.limit_torque(buf, self._prev, self._tau_max, self.rate_limit * dt, n)
+        count_torque_flags(counters, flags)
+        self.nonfinite = bool(flags & kern.F_NONFINITE)
+        return buf.tolist()
+
+
+def count_torque_flags(counters: Counters, flags: int) -> None:
+    """Count the events `_kernel.limit_torque` / `_kernel.tick` reported in `flags`."""
+    if flags & kern.F_NONFINITE:
+        counters.torque_nonfinite += 1
+    if flags & kern.F_RATE:
+        counters.torque_rate_limited += 1
+    if flags & kern.F_SATURATED:
+        counters.torque_saturated += 1
+    if flags & kern.F_CLIPPED:
+        counters.error_clipped += 1

@@ -8,8 +8,10 @@ Three laws, picked by `ControllerConfig.stiffness` through `make_stiffness`:
 - `LearnedStiffness` ("learned"): a policy's predicted `k_st` (carried by the target) mapped
   through the same U Sigma U^T path (eqs. 5-8).
 
-Hot-path contract. The controller calls `update(xd, e, de, f_norm, dt)` once per tick with
-plain Python floats (tuples/lists of 3), then reads the *modal* gains when `modal` is True:
+Hot-path contract. A law's state is the float64 array `s` (layout `_kernel.L_*`); the built-in
+laws' per-tick step (`_kernel.law_step`) runs inside the controller's compiled tick, and their
+`update(xd, e, de, f_norm, dt)` runs the same step from Python. The tick then reads the
+*modal* gains when `modal` is True:
 
     K_trans = k_perp I + (k_par - k_perp) p p^T,   D_trans = d_perp I + (d_par - d_perp) p p^T,
     K_rot = k_rot I,                               D_rot = d_rot I,
@@ -37,11 +39,12 @@ from __future__ import annotations
 import abc
 import math
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from impact_hal.config import ControllerConfig
+from impact_hal.control import _kernel as kern
 
 if TYPE_CHECKING:
     from impact_hal.control.passivity import EnergyTank
@@ -59,28 +62,15 @@ __all__ = [
 
 Vec3 = Sequence[float]
 
-_BASIS_SWITCH = 0.1  # projection norm below which u2 is rebuilt from u3 (motion turned onto u2)
-
 
 def orthonormal_basis(p: Vec3, u2_prev: Vec3, u3_prev: Vec3) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """(u2, u3) completing the unit vector `p` to a right-handed orthonormal basis [p, u2, u3],
     chosen as close as possible to the previous (u2, u3), so the basis moves continuously."""
-    p0, p1, p2 = p
-    a0, a1, a2 = u2_prev
-    d = a0 * p0 + a1 * p1 + a2 * p2
-    a0, a1, a2 = a0 - d * p0, a1 - d * p1, a2 - d * p2
-    n = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-    if n >= _BASIS_SWITCH:
-        u2 = (a0 / n, a1 / n, a2 / n)
-        u3 = (p1 * u2[2] - p2 * u2[1], p2 * u2[0] - p0 * u2[2], p0 * u2[1] - p1 * u2[0])
-        return u2, u3
-    b0, b1, b2 = u3_prev
-    d = b0 * p0 + b1 * p1 + b2 * p2
-    b0, b1, b2 = b0 - d * p0, b1 - d * p1, b2 - d * p2
-    n = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)  # >= ~0.99: u3_prev is ~orthogonal to p here
-    u3 = (b0 / n, b1 / n, b2 / n)
-    u2 = (u3[1] * p2 - u3[2] * p1, u3[2] * p0 - u3[0] * p2, u3[0] * p1 - u3[1] * p0)
-    return u2, u3
+    ls = np.zeros(kern.LAW_SIZE)
+    ls[kern.L_U2 : kern.L_U2 + 3] = u2_prev
+    ls[kern.L_U3 : kern.L_U3 + 3] = u3_prev
+    kern.basis_update(ls, float(p[0]), float(p[1]), float(p[2]))
+    return tuple(ls[kern.L_U2 : kern.L_U2 + 3].tolist()), tuple(ls[kern.L_U3 : kern.L_U3 + 3].tolist())
 
 
 def damping_from_stiffness(k: np.ndarray, zeta: float) -> np.ndarray:
@@ -89,34 +79,80 @@ def damping_from_stiffness(k: np.ndarray, zeta: float) -> np.ndarray:
     return (v * (2.0 * zeta * np.sqrt(np.clip(w, 0.0, None)))) @ v.T
 
 
+def _scalar(i: int, doc: str) -> Any:
+    def get(self: StiffnessLaw) -> float:
+        return float(self.s[i])
+
+    def set_(self: StiffnessLaw, value: float) -> None:
+        self.s[i] = value
+
+    return property(get, set_, doc=doc)
+
+
+def _vec3(i: int, doc: str) -> Any:
+    def get(self: StiffnessLaw) -> tuple[float, ...]:
+        return tuple(self.s[i : i + 3].tolist())
+
+    def set_(self: StiffnessLaw, value: Vec3) -> None:
+        self.s[i : i + 3] = value
+
+    return property(get, set_, doc=doc)
+
+
 class StiffnessLaw(abc.ABC):
-    """Strategy interface (see the module docstring for the hot-path contract)."""
+    """Strategy interface (see the module docstring for the hot-path contract).
+
+    A law's state lives in `s`, a float64 array in the layout of `impact_hal.control._kernel`
+    (`L_*`), which the compiled tick reads and, for the built-in laws, updates; the attributes
+    below are views of it. A law written in Python (a subclass that implements `update` and sets
+    these attributes) keeps `kernel_kind = LAW_EXTERNAL`: the controller then calls its `update`
+    every tick before the compiled rest of the tick.
+    """
 
     name: ClassVar[str] = "law"
+    kernel_kind: ClassVar[int] = kern.LAW_EXTERNAL
 
-    # Modal gains, read by the controller every tick when `modal` is True.
-    modal: bool = True
-    k_st: float
-    k_par: float
-    k_perp: float
-    d_par: float
-    d_perp: float
-    k_rot: float
-    d_rot: float
-    p: tuple[float, ...]
-    # [K_c | D_c], current when `modal` is False.
-    kd: np.ndarray
+    k_st = _scalar(kern.L_KST, "the stiffness along the motion direction (N/m)")
+    k_par = _scalar(kern.L_KPAR, "modal gain along p (N/m)")
+    k_perp = _scalar(kern.L_KPERP, "modal gain orthogonal to p (N/m)")
+    d_par = _scalar(kern.L_DPAR, "modal damping along p (Ns/m)")
+    d_perp = _scalar(kern.L_DPERP, "modal damping orthogonal to p (Ns/m)")
+    k_rot = _scalar(kern.L_KROT, "rotational stiffness (Nm/rad)")
+    d_rot = _scalar(kern.L_DROT, "rotational damping (Nms/rad)")
+    p = _vec3(kern.L_P, "the motion direction, U's first column")
+    u2 = _vec3(kern.L_U2, "U's second column")
+    u3 = _vec3(kern.L_U3, "U's third column")
 
     def __init__(self, k_min: float, k_rot: float, zeta: float) -> None:
+        self.s = np.zeros(kern.LAW_SIZE)
+        self.s[kern.L_KIND] = self.kernel_kind
+        self.s[kern.L_MODAL] = 1.0
         self.k_min = float(k_min)
         self.zeta = float(zeta)
+        self.s[kern.L_TWOZETA] = 2.0 * zeta
         self.k_rot = float(k_rot)
         self.d_rot = 2.0 * zeta * math.sqrt(k_rot)
         self.d_min = 2.0 * zeta * math.sqrt(k_min)
         self.p = (1.0, 0.0, 0.0)
         self.u2 = (0.0, 1.0, 0.0)
         self.u3 = (0.0, 0.0, 1.0)
-        self.kd = np.zeros((6, 12))
+
+    k_min = _scalar(kern.L_KMIN, "the lower stiffness bound (N/m)")
+    d_min = _scalar(kern.L_DMIN, "the damping at k_min")
+
+    @property
+    def modal(self) -> bool:
+        """True: the gains are the modal ones; False: `kd` holds [K_c | D_c]."""
+        return bool(self.s[kern.L_MODAL])
+
+    @modal.setter
+    def modal(self, value: bool) -> None:
+        self.s[kern.L_MODAL] = 1.0 if value else 0.0
+
+    @property
+    def kd(self) -> np.ndarray:
+        """[K_c | D_c] (6x12), current when `modal` is False: a writable view of `s`."""
+        return self.s[kern.L_KD : kern.L_KD + 72].reshape(6, 12)
 
     @abc.abstractmethod
     def reset(self) -> None:
@@ -137,7 +173,7 @@ class StiffnessLaw(abc.ABC):
 
     def basis(self) -> np.ndarray:
         """U = [p, u2, u3] as a 3x3 matrix (columns)."""
-        return np.array([self.p, self.u2, self.u3]).T
+        return self.s[kern.L_P : kern.L_P + 9].reshape(3, 3).T.copy()
 
     def matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """K_c and D_c (6x6). Modal laws: translational blocks U Sigma_k U^T and U Sigma_d U^T."""
@@ -152,12 +188,33 @@ class StiffnessLaw(abc.ABC):
         d[3:, 3:] = self.d_rot * np.eye(3)
         return k, d
 
+    def _compiled_update(self, xd: Vec3, e: Vec3, de: Vec3, f_norm: float, dt: float) -> None:
+        """The built-in laws' `update`: the same compiled step the controller's tick runs."""
+        kern.law_step(
+            self.s,
+            float(xd[0]),
+            float(xd[1]),
+            float(xd[2]),
+            float(e[0]),
+            float(e[1]),
+            float(e[2]),
+            float(de[0]),
+            float(de[1]),
+            float(de[2]),
+            float(f_norm),
+            float(dt),
+        )
+
 
 class _DirectionalLaw(StiffnessLaw):
     """Shared by the self-tuning and learned laws: P = X_d(t) - X_d(t-1) sets U; k_st sets Sigma.
 
-    An optional `EnergyTank` (passivity guard) may veto the energy a stiffness change injects.
+    An optional `EnergyTank` (passivity guard) may veto the energy a stiffness change injects;
+    its state then lives inside this law's `s` (the tank is bound to a view of it).
     """
+
+    k_max = _scalar(kern.L_KMAX, "the upper stiffness bound (N/m)")
+    min_step = _scalar(kern.L_MINSTEP, "|P| (m) below which the last direction is kept")
 
     def __init__(
         self,
@@ -174,16 +231,16 @@ class _DirectionalLaw(StiffnessLaw):
         self.k_max = float(k_max)
         self.min_step = float(min_step)
         self.tank = tank
-        self._two_zeta = 2.0 * zeta
+        if tank is not None:
+            tank.bind(self.s, kern.L_TANK)
+            self.s[kern.L_HAS_TANK] = 1.0
         self.reset()
 
     def reset(self) -> None:
-        self.k_st = self.k_min
-        self.k_par = self.k_min
-        self.k_perp = self.k_min
-        self.d_par = self.d_min
-        self.d_perp = self.d_min
-        self._xd_prev: Vec3 | None = None
+        s = self.s
+        s[kern.L_KST] = s[kern.L_KPAR] = s[kern.L_KPERP] = s[kern.L_KMIN]
+        s[kern.L_DPAR] = s[kern.L_DPERP] = s[kern.L_DMIN]
+        s[kern.L_HAS_XDP] = 0.0
         if self.tank is not None:
             self.tank.reset()
 
@@ -193,36 +250,16 @@ class _DirectionalLaw(StiffnessLaw):
         self.reset()
         if self.tank is not None and energy is not None:
             self.tank.energy = energy
-        self._xd_prev = xd_prev
+        if xd_prev is not None:
+            self.s[kern.L_XDP : kern.L_XDP + 3] = xd_prev
+            self.s[kern.L_HAS_XDP] = 1.0
 
-    def _track_direction(self, xd: Vec3) -> None:
-        """Algorithm 1's P and getOrthonormalBasis(P); keeps the last direction when |P| ~ 0."""
-        prev = self._xd_prev
-        self._xd_prev = xd
-        if prev is None:
-            return
-        px, py, pz = xd[0] - prev[0], xd[1] - prev[1], xd[2] - prev[2]
-        n = math.sqrt(px * px + py * py + pz * pz)
-        if not n > self.min_step:  # also False for NaN: keep the last direction
-            return
-        p = (px / n, py / n, pz / n)
-        self.u2, self.u3 = orthonormal_basis(p, self.u2, self.u3)
-        self.p = p
-
-    def _set_k(self, k_new: float, p_old: tuple[float, ...], e: Vec3, de: Vec3, dt: float) -> None:
-        """Apply k_new (through the tank, if any) and refresh Sigma_d."""
-        tank = self.tank
-        if tank is not None:
-            k_new = tank.guard(self.k_st, p_old, k_new, self.p, self.k_min, e)
-            tank.dissipate(self.d_par, self.d_perp, self.p, de, dt)
-        if k_new != self.k_st:
-            self.k_st = k_new
-            self.k_par = k_new
-            self.d_par = self._two_zeta * math.sqrt(k_new)
+    def update(self, xd: Vec3, e: Vec3, de: Vec3, f_norm: float, dt: float) -> None:
+        self._compiled_update(xd, e, de, f_norm, dt)
 
 
 class SelfTuningStiffness(_DirectionalLaw):
-    """Algorithm 1 of the paper, exactly.
+    """Algorithm 1 of the paper, exactly (`_kernel.law_step`).
 
     Per tick: if ||X_err|| > X_err_th, k_st = min(k_max, k_st + alpha ||X_err|| dT); elif
     F_dot > F_dot_th, k_st = max(k_min, k_st - alpha 1e-2 F_dot dT), with the force drop rate
@@ -235,6 +272,13 @@ class SelfTuningStiffness(_DirectionalLaw):
     """
 
     name = "adaptive"
+    kernel_kind = kern.LAW_ADAPTIVE
+
+    alpha = _scalar(kern.L_ALPHA, "Algorithm 1's alpha")
+    x_err_th = _scalar(kern.L_XTH, "Algorithm 1's X_err_th (m)")
+    f_dot_th = _scalar(kern.L_FTH, "Algorithm 1's F_dot_th (N/s)")
+    f_dot = _scalar(kern.L_FDOT, "the last tick's force drop rate (N/s)")
+    x_err = _scalar(kern.L_XERR, "the last tick's ||X_err|| (m)")
 
     def __init__(
         self,
@@ -249,45 +293,20 @@ class SelfTuningStiffness(_DirectionalLaw):
         force_filter_hz: float | None = None,
         tank: EnergyTank | None = None,
     ) -> None:
+        if force_filter_hz is not None and force_filter_hz <= 0.0:
+            raise ValueError(f"force_filter_hz must be > 0 or None, got {force_filter_hz}")
+        super().__init__(k_min, k_max, k_rot, zeta, min_step, tank)
         self.alpha = float(alpha)
         self.x_err_th = float(x_err_th)
         self.f_dot_th = float(f_dot_th)
-        if force_filter_hz is not None and force_filter_hz <= 0.0:
-            raise ValueError(f"force_filter_hz must be > 0 or None, got {force_filter_hz}")
         self.force_filter_hz = force_filter_hz
-        super().__init__(k_min, k_max, k_rot, zeta, min_step, tank)
+        self.s[kern.L_FHZ] = 0.0 if force_filter_hz is None else float(force_filter_hz)
 
     def reset(self) -> None:
         super().reset()
-        self._f_prev: float | None = None
-        self.f_dot = 0.0
-        self.x_err = 0.0
-
-    def update(self, xd: Vec3, e: Vec3, de: Vec3, f_norm: float, dt: float) -> None:
-        p_old = self.p
-        if xd is not self._xd_prev:
-            self._track_direction(xd)
-        f_prev = self._f_prev
-        if f_prev is None:
-            f_prev = f_norm
-        elif self.force_filter_hz is not None:
-            a = dt / (dt + 1.0 / (2.0 * math.pi * self.force_filter_hz))
-            f_norm = f_prev + a * (f_norm - f_prev)
-        self._f_prev = f_norm
-        f_dot = (f_prev - f_norm) / dt
-        x_err = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
-        self.f_dot = f_dot
-        self.x_err = x_err
-        k = self.k_st
-        if x_err > self.x_err_th:  # increase stiffness
-            k = min(self.k_max, k + self.alpha * x_err * dt)
-        elif f_dot > self.f_dot_th:  # decrease stiffness
-            k = max(self.k_min, k - self.alpha * 1e-2 * f_dot * dt)
-        if self.tank is not None:
-            self._set_k(k, p_old, e, de, dt)
-        elif k != self.k_st:
-            self.k_st = self.k_par = k
-            self.d_par = self._two_zeta * math.sqrt(k)
+        self.s[kern.L_HAS_FPREV] = 0.0
+        self.s[kern.L_FDOT] = 0.0
+        self.s[kern.L_XERR] = 0.0
 
 
 class LearnedStiffness(_DirectionalLaw):
@@ -300,6 +319,7 @@ class LearnedStiffness(_DirectionalLaw):
     """
 
     name = "learned"
+    kernel_kind = kern.LAW_LEARNED
 
     def __init__(
         self,
@@ -315,7 +335,7 @@ class LearnedStiffness(_DirectionalLaw):
     def reset(self) -> None:
         super().reset()
         self.modal = True
-        self._k_cmd = self.k_min
+        self.s[kern.L_KCMD] = self.s[kern.L_KMIN]
 
     def on_target(self, position: Vec3, k_st: float | None, stiffness: np.ndarray | None) -> None:
         if stiffness is not None:
@@ -326,14 +346,7 @@ class LearnedStiffness(_DirectionalLaw):
             return
         self.modal = True
         if k_st is not None and math.isfinite(k_st):
-            self._k_cmd = min(self.k_max, max(self.k_min, float(k_st)))
-
-    def update(self, xd: Vec3, e: Vec3, de: Vec3, f_norm: float, dt: float) -> None:
-        p_old = self.p
-        if xd is not self._xd_prev:
-            self._track_direction(xd)
-        if self._k_cmd != self.k_st or self.tank is not None:
-            self._set_k(self._k_cmd, p_old, e, de, dt)
+            self.s[kern.L_KCMD] = min(self.k_max, max(self.k_min, float(k_st)))
 
 
 class FixedStiffness(StiffnessLaw):
@@ -343,6 +356,7 @@ class FixedStiffness(StiffnessLaw):
     """
 
     name = "fixed"
+    kernel_kind = kern.LAW_FIXED
 
     def __init__(self, diagonal: Sequence[float], zeta: float = 0.7) -> None:
         k = np.asarray(diagonal, dtype=np.float64)
@@ -353,8 +367,7 @@ class FixedStiffness(StiffnessLaw):
         d = 2.0 * zeta * np.sqrt(k)
         self.kd[:, :6] = np.diag(k)
         self.kd[:, 6:] = np.diag(d)
-        iso = bool(np.all(k[:3] == k[0]) and np.all(k[3:] == k[3]))
-        self.modal = iso
+        self.modal = bool(np.all(k[:3] == k[0]) and np.all(k[3:] == k[3]))
         self.k_st = float(k[0])
         self.k_par = self.k_perp = float(k[0])
         self.d_par = self.d_perp = float(d[0])
