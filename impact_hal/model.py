@@ -8,6 +8,7 @@ angular velocity in the base frame), the joint-space mass matrix M, C(q, dq) dq 
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -66,6 +67,26 @@ class Dynamics:
     mass: np.ndarray  # 7x7, symmetric
     coriolis: np.ndarray  # C(q, dq) dq
     gravity: np.ndarray  # g(q)
+
+
+def _quat_xyzw(r: list[list[float]]) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix given as rows of floats (Shepperd)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        x, y, z, w = (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s, 0.25 * s
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        x, y, z, w = 0.25 * s, (r01 + r10) / s, (r02 + r20) / s, (r21 - r12) / s
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        x, y, z, w = (r01 + r10) / s, 0.25 * s, (r12 + r21) / s, (r02 - r20) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        x, y, z, w = (r02 + r20) / s, (r12 + r21) / s, 0.25 * s, (r10 - r01) / s
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return x / n, y / n, z / n, w / n
 
 
 class RobotModel:
@@ -134,6 +155,21 @@ class RobotModel:
         pin.computeJointJacobians(self.model, self.data, q)
         pin.updateFramePlacements(self.model, self.data)
         return np.array(pin.getFrameJacobian(self.model, self.data, self._tcp_id, pin.LOCAL_WORLD_ALIGNED))
+
+    def tcp_pose_twist(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """[TCP position (3), quaternion x y z w (4), linear (3) and angular (3) velocity] in the base
+        frame, as one fresh float64 array (the tail of `ArmState._from_engine`'s block): one
+        Jacobian pass gives both the placement and J dq (a kinematic backend's 1 kHz read)."""
+        pin = self._pin
+        model, data, fid = self.model, self.data, self._tcp_id
+        pin.computeJointJacobians(model, data, q)
+        placement = pin.updateFramePlacement(model, data, fid)
+        jac = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+        out = np.empty(13)
+        out[:3] = placement.translation
+        out[3:7] = _quat_xyzw(placement.rotation.tolist())  # pin.Quaternion(R) costs ~10 us of binding
+        jac.dot(dq, out=out[7:])
+        return out
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         m = np.array(self._pin.crba(self.model, self.data, self._q(q)))

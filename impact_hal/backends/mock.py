@@ -26,7 +26,6 @@ from impact_hal.types import (
     GripperState,
     Pose,
     RobotSpec,
-    Twist,
     Wrench,
 )
 
@@ -80,9 +79,8 @@ class MockArm(Arm):
         self.tau[:] = 0.0
 
     def _read(self) -> ArmState:
-        pose = self._model.fk(self.q)
-        v = self._model.jacobian(self.q) @ self.dq
-        return ArmState(self.q, self.dq, self.tau, pose, Twist(v[:3], v[3:]), self._clock.t)
+        kin = self._model.tcp_pose_twist(self.q, self.dq)
+        return ArmState._from_engine(np.concatenate([self.q, self.dq, self.tau, kin]), self._spec.dof, self._clock.t)
 
     def _write(self, tau: np.ndarray) -> None:
         h = self._spec.control_period / self.substeps
