@@ -167,6 +167,10 @@ def test_substeps_keep_the_control_period() -> None:
         assert math.isclose(m.opt.timestep, 2.5e-4)
         robot.arm.write(np.zeros(7))
         assert math.isclose(robot.now(), 1e-3, abs_tol=1e-12)
+        for _ in range(999):
+            robot.arm.write(np.zeros(7))
+        _, d, _ = robot.sim.require()
+        assert robot.now() == robot.arm.read().stamp == d.time  # the backend's clock is MuJoCo's, exactly
     finally:
         robot.disconnect()
 
@@ -413,7 +417,8 @@ def test_read_is_a_frozen_snapshot_of_the_engine_state(wipe: MujocoRobot) -> Non
 
 def test_diverged_simulation_raises_device_error(empty: MujocoRobot) -> None:
     _, d, lay = empty.sim.require()
-    d.qpos[lay.arm_qpos.start] = np.nan
+    d.qpos[lay.arm_qpos.start] = np.nan  # diverges in the next step (reads see the last step's state)
+    empty.arm.write(np.zeros(7))
     with pytest.raises(DeviceError, match="diverged"):
         empty.arm.read()
 
@@ -525,6 +530,59 @@ def test_plug_starts_in_its_cradle(plug: MujocoRobot) -> None:
     for _ in range(300):
         plug.arm.write(np.zeros(7))
     assert np.linalg.norm(plug.sim.body_pose("plug").position - start) < 1 * MM
+
+
+def test_collision_filtering_keeps_every_pair_that_can_touch(wipe: MujocoRobot) -> None:
+    """builder.py's table: the hand, fingers and links 4-7 meet the fixed scene, links 1-3 (which
+    cannot reach it) and the floor meet only free objects, robot geoms never meet each other."""
+    m, _, _ = wipe.sim.require()
+
+    def geoms(body: str) -> list[int]:
+        return [g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name == body]
+
+    def collide(a: int, b: int) -> bool:
+        return bool((m.geom_contype[a] & m.geom_conaffinity[b]) or (m.geom_contype[b] & m.geom_conaffinity[a]))
+
+    table, board = geoms("table")[0], geoms("whiteboard")[0]
+    eraser, floor = geoms("eraser"), m.geom("floor").id
+    distal = [
+        g
+        for b in ("panda_link4", "panda_link7", "panda_hand", "panda_leftfinger", "panda_rightfinger")
+        for g in geoms(b)
+    ]
+    proximal = [g for b in ("panda_link1", "panda_link2", "panda_link3") for g in geoms(b)]
+    assert distal and proximal and eraser
+    for g in distal:
+        assert collide(g, table) and collide(g, board) and all(collide(g, e) for e in eraser)
+        assert not collide(g, floor)
+    for g in proximal:
+        assert not collide(g, table) and not collide(g, board) and not collide(g, floor)
+        assert all(collide(g, e) for e in eraser)
+    assert not any(collide(a, b) for a in distal + proximal for b in distal + proximal)
+    assert all(collide(e, floor) and collide(e, table) and collide(e, board) for e in eraser)
+
+
+def test_a_resting_object_sleeps_until_touched_moved_or_pushed(wipe: MujocoRobot) -> None:
+    """Sleeping islands: the eraser at rest is frozen (skipped by collision and dynamics), keeps
+    its last contact readings, and wakes when teleported or pushed; the arm never sleeps."""
+    _, d, lay = wipe.sim.require()
+    body = lay.scene_bodies["eraser"]
+    start = wipe.sim.body_pose("eraser")
+    for _ in range(50):
+        wipe.arm.write(np.zeros(7))
+    assert d.body_awake[body] == 0  # asleep
+    assert d.body_awake[lay.hand_body] == 1  # actuated: never sleeps
+    wipe.sim.set_free_body("eraser", Pose(start.position + np.array([0.0, 0.0, 0.02]), start.quaternion))
+    assert d.body_awake[body] == 1  # moving it wakes it ...
+    for _ in range(300):
+        wipe.arm.write(np.zeros(7))
+    assert wipe.sim.body_pose("eraser").position[2] == pytest.approx(start.position[2], abs=0.5 * MM)  # ... it fell
+    assert d.body_awake[body] == 0  # and went back to sleep
+    for _ in range(100):
+        d.xfrc_applied[body, :3] = (2.0, 0.0, 0.0)  # a push wakes it and slides it
+        wipe.arm.write(np.zeros(7))
+    d.xfrc_applied[:] = 0.0
+    assert wipe.sim.body_pose("eraser").position[0] > start.position[0] + 5 * MM
 
 
 def test_wiping_erases_marks_under_the_pressed_eraser(wipe: MujocoRobot) -> None:

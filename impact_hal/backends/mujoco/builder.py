@@ -41,10 +41,30 @@ __all__ = [
     "panda_mjspec",
 ]
 
-# Collision filtering: robot geoms collide with the world but not with each other
-# (a pair collides when (contype1 & conaffinity2) or (contype2 & conaffinity1)).
-ROBOT_CONTYPE, ROBOT_CONAFFINITY = 2, 1
-WORLD_CONTYPE, WORLD_CONAFFINITY = 1, 3
+# Collision filtering (a pair collides when (contype1 & conaffinity2) or (contype2 & conaffinity1)).
+# Each geom's contype is its category bit; only free objects list other categories in conaffinity:
+#
+#                     surfaces  objects  robot  proximal  floor
+#   surfaces (fixed)      -        x       x       -        -     table, board, socket, cradle
+#   objects (free)        x        x       x       x        x     eraser, plug
+#   robot                 x        x       -       -        -     link0, links 4-7, hand, fingers
+#   proximal              -        x       -       -        -     links 1-3
+#   floor                 -        x       -       -        -     decorative plane 0.75 m down
+#
+# Robot geoms never collide with each other (no self-collision, as before). Pairs that cannot
+# touch are not tested at all (each costs a mesh narrowphase per step, the table being in every
+# link's bounding sphere): links 1-3 stay >= 0.11 m above the table top over their whole joint
+# range (gridded over q2, q3; the tallest fixed scene body, the socket, is 4.5 cm), so they only
+# meet free objects (a held object swung back); the floor lies below the table, out of the arm's
+# reach, and only catches objects that fall off. Link0 collides with objects pushed against it
+# (never with the fixed scene: MuJoCo skips pairs of bodies that are both welded to the world).
+SURFACE_BIT, OBJECT_BIT, ROBOT_BIT, PROXIMAL_BIT, FLOOR_BIT = 1, 2, 4, 8, 16
+SURFACE_CONTYPE, SURFACE_CONAFFINITY = SURFACE_BIT, 0
+OBJECT_CONTYPE, OBJECT_CONAFFINITY = OBJECT_BIT, SURFACE_BIT | OBJECT_BIT | ROBOT_BIT | PROXIMAL_BIT | FLOOR_BIT
+ROBOT_CONTYPE, ROBOT_CONAFFINITY = ROBOT_BIT, SURFACE_BIT
+PROXIMAL_CONTYPE, PROXIMAL_CONAFFINITY = PROXIMAL_BIT, 0
+FLOOR_CONTYPE, FLOOR_CONAFFINITY = FLOOR_BIT, 0
+PROXIMAL_BODIES = ("panda_link1", "panda_link2", "panda_link3")
 HIDDEN_GROUP = 5  # sites and helper geoms: not drawn by the default visualisation options
 
 # Contact parameters (measured in tests/test_mujoco_backend.py and the backend report).
@@ -99,8 +119,10 @@ class Layout:
     tcp_site: int
     ft_site: int
     hand_body: int
+    sensor_arm: slice  # arm joint positions n, velocities n, motor forces n
     sensor_tcp: slice  # framepos 3, framequat 4 (w, x, y, z), framelinvel 3, frameangvel 3
     sensor_ft: slice  # force 3, torque 3, in the ft site frame
+    sensor_ft_frame: slice  # right after sensor_ft: ft site x, y, z axes 9, hand subtree com 3, site pos 3
     sensor_wipe: int | None  # contact sensor: found, net force (world) 3
     cameras: dict[str, int]
     free_bodies: dict[str, FreeBody]
@@ -171,8 +193,8 @@ def _add_scene_body(spec: mujoco.MjSpec, body: SceneBody) -> None:
             quat=list(_wxyz(g.pose.quaternion)),
             rgba=list(g.rgba),
             friction=[g.friction, SCENE_TORSION, SCENE_ROLL],
-            contype=WORLD_CONTYPE,
-            conaffinity=WORLD_CONAFFINITY,
+            contype=SURFACE_CONTYPE if body.fixed else OBJECT_CONTYPE,
+            conaffinity=SURFACE_CONAFFINITY if body.fixed else OBJECT_CONAFFINITY,
             solref=list(SCENE_SOLREF),
             solimp=list(SCENE_SOLIMP),
         )
@@ -186,8 +208,12 @@ def _configure_robot(spec: mujoco.MjSpec) -> None:
     for b in robot_bodies:
         b.gravcomp = 1.0  # the backend's g(q): torque commands exclude gravity, as on FCI
         finger = "finger" in b.name
+        proximal = b.name in PROXIMAL_BODIES
         for g in b.geoms:
-            g.contype, g.conaffinity = ROBOT_CONTYPE, ROBOT_CONAFFINITY
+            if proximal:
+                g.contype, g.conaffinity = PROXIMAL_CONTYPE, PROXIMAL_CONAFFINITY
+            else:
+                g.contype, g.conaffinity = ROBOT_CONTYPE, ROBOT_CONAFFINITY
             g.rgba = [0.25, 0.25, 0.27, 1.0] if finger or b.name == HAND_BODY else [0.92, 0.92, 0.92, 1.0]
             if finger:
                 g.friction = list(FINGER_FRICTION)
@@ -235,32 +261,53 @@ def _add_drives(spec: mujoco.MjSpec) -> None:
 
 
 def _add_sensors(spec: mujoco.MjSpec, scene: Scene) -> None:
-    """TCP pose and twist (world = base frame), the flange-hand wrench, the eraser-board contact."""
+    """Arm joints and motor forces, TCP pose and twist (world = base frame), the flange-hand
+    wrench with the frame it is expressed in, the eraser-board contact.
+
+    The sensors only copy what MuJoCo computes anyway (qpos, qvel, actuator_force, site frames,
+    subtree_com), so every value is bit-identical to the `MjData` field. Their point is the
+    layout: one `ArmState` read is one gather from `sensordata` (plus the gravity compensation)
+    and one F/T read one contiguous slice, instead of a concatenation of many small views.
+    """
+    sens, obj = mujoco.mjtSensor, mujoco.mjtObj
+    for suffix, kind in (("pos", sens.mjSENS_JOINTPOS), ("vel", sens.mjSENS_JOINTVEL)):
+        for name in PANDA_ARM_JOINTS:
+            spec.add_sensor(name=f"{name}_{suffix}", type=kind, objtype=obj.mjOBJ_JOINT, objname=name)
+    for name in PANDA_ARM_JOINTS:  # actuator_force of the arm motors (the applied, clipped command)
+        motor = f"{name}_motor"
+        spec.add_sensor(name=f"{motor}_force", type=sens.mjSENS_ACTUATORFRC, objtype=obj.mjOBJ_ACTUATOR, objname=motor)
     tcp_body = spec.body(TCP_BODY)
     tcp_body.add_site(name="tcp", group=HIDDEN_GROUP)
     # The F/T sensor measures the interaction between the hand and its parent (the flange). Its
     # site sits on the hand at the TCP, so MuJoCo reports the torque about the TCP directly.
     spec.body(HAND_BODY).add_site(name="ft", pos=list(tcp_body.pos), quat=list(tcp_body.quat), group=HIDDEN_GROUP)
-    site = mujoco.mjtObj.mjOBJ_SITE
+    site = obj.mjOBJ_SITE
     for name, kind in (
-        ("tcp_pos", mujoco.mjtSensor.mjSENS_FRAMEPOS),
-        ("tcp_quat", mujoco.mjtSensor.mjSENS_FRAMEQUAT),
-        ("tcp_linvel", mujoco.mjtSensor.mjSENS_FRAMELINVEL),
-        ("tcp_angvel", mujoco.mjtSensor.mjSENS_FRAMEANGVEL),
+        ("tcp_pos", sens.mjSENS_FRAMEPOS),
+        ("tcp_quat", sens.mjSENS_FRAMEQUAT),
+        ("tcp_linvel", sens.mjSENS_FRAMELINVEL),
+        ("tcp_angvel", sens.mjSENS_FRAMEANGVEL),
     ):
         spec.add_sensor(name=name, type=kind, objtype=site, objname="tcp")
-    spec.add_sensor(name="ft_force", type=mujoco.mjtSensor.mjSENS_FORCE, objtype=site, objname="ft")
-    spec.add_sensor(name="ft_torque", type=mujoco.mjtSensor.mjSENS_TORQUE, objtype=site, objname="ft")
+    spec.add_sensor(name="ft_force", type=sens.mjSENS_FORCE, objtype=site, objname="ft")
+    spec.add_sensor(name="ft_torque", type=sens.mjSENS_TORQUE, objtype=site, objname="ft")
+    # right after the wrench: its frame (site x, y, z axes = the columns of site_xmat), the hand
+    # subtree's centre of mass and the site position, for the weight compensation (robot.py)
+    spec.add_sensor(name="ft_xaxis", type=sens.mjSENS_FRAMEXAXIS, objtype=site, objname="ft")
+    spec.add_sensor(name="ft_yaxis", type=sens.mjSENS_FRAMEYAXIS, objtype=site, objname="ft")
+    spec.add_sensor(name="ft_zaxis", type=sens.mjSENS_FRAMEZAXIS, objtype=site, objname="ft")
+    spec.add_sensor(name="hand_com", type=sens.mjSENS_SUBTREECOM, objtype=obj.mjOBJ_BODY, objname=HAND_BODY)
+    spec.add_sensor(name="ft_pos", type=sens.mjSENS_FRAMEPOS, objtype=site, objname="ft")
     if scene.wipe is not None:
         board = next(b for b in scene.bodies if any(g.name == "board_surface" for g in b.geoms))
         # found + net contact force of the board on the eraser (all its geoms), world frame;
         # intprm = (data fields: found|force, reduce: netforce, num: 1)
         spec.add_sensor(
             name="wipe_contact",
-            type=mujoco.mjtSensor.mjSENS_CONTACT,
-            objtype=mujoco.mjtObj.mjOBJ_BODY,
+            type=sens.mjSENS_CONTACT,
+            objtype=obj.mjOBJ_BODY,
             objname=board.name,
-            reftype=mujoco.mjtObj.mjOBJ_BODY,
+            reftype=obj.mjOBJ_BODY,
             refname=scene.wipe.eraser,
             intprm=[3, 3, 1],
         )
@@ -281,8 +328,8 @@ def _add_environment(spec: mujoco.MjSpec, scene: Scene) -> None:
         size=[3.0, 3.0, 0.05],
         pos=[0.0, 0.0, scene.table_top_z - 0.75],
         rgba=[0.35, 0.37, 0.4, 1.0],
-        contype=WORLD_CONTYPE,
-        conaffinity=WORLD_CONAFFINITY,
+        contype=FLOOR_CONTYPE,
+        conaffinity=FLOOR_CONAFFINITY,
     )
     # No shadows and light multisampling: with software OpenGL (llvmpipe) shadow maps cost
     # ~100 ms a frame, without them a 240x320 frame renders in a few ms.
@@ -317,6 +364,13 @@ def _set_options(spec: mujoco.MjSpec, control_period: float, substeps: int) -> N
     opt.impratio = 10.0  # 30+ makes light objects pressed on thin plates unstable
     opt.iterations = 50
     opt.ls_iterations = 20
+    # Sleeping islands (MuJoCo >= 3.3): a free object that has rested (every velocity under
+    # sleep_tolerance, 1 mm/s, for mjMINAWAKE = 10 steps) is frozen and skipped (its contacts with
+    # fixed bodies and its dynamics) until something awake touches it, its qpos/qvel are set or a
+    # force is applied (xfrc_applied): an eraser on the table costs ~9 us of the ~50 us step.
+    # Its sensors keep their last values (the eraser-board force of a resting eraser stays its
+    # weight). The arm and fingers never sleep: actuated trees get the compiler's "never" policy.
+    opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
 
 
 def build_spec(
@@ -356,6 +410,11 @@ def _layout(model: mujoco.MjModel, scene: Scene, cameras: tuple[CameraSpec, ...]
     motors = [model.actuator(f"{nm}_motor").id for nm in PANDA_ARM_JOINTS]
     if motors != list(range(motors[0], motors[0] + n)):
         raise RuntimeError("mujoco backend: arm motors are not contiguous")
+    sensor_arm = _sensor_slice(model, f"{PANDA_ARM_JOINTS[0]}_pos", f"{PANDA_ARM_JOINTS[-1]}_motor_force")
+    sensor_ft = _sensor_slice(model, "ft_force", "ft_torque")
+    sensor_ft_frame = _sensor_slice(model, "ft_xaxis", "ft_pos")
+    if sensor_arm.stop - sensor_arm.start != 3 * n or sensor_ft_frame != slice(sensor_ft.stop, sensor_ft.stop + 15):
+        raise RuntimeError("mujoco backend: the arm / F/T sensors are not laid out as the hot path reads them")
     free: dict[str, FreeBody] = {}
     for b in scene.bodies:
         if not b.fixed:
@@ -372,8 +431,10 @@ def _layout(model: mujoco.MjModel, scene: Scene, cameras: tuple[CameraSpec, ...]
         tcp_site=model.site("tcp").id,
         ft_site=model.site("ft").id,
         hand_body=model.body(HAND_BODY).id,
+        sensor_arm=sensor_arm,
         sensor_tcp=_sensor_slice(model, "tcp_pos", "tcp_angvel"),
-        sensor_ft=_sensor_slice(model, "ft_force", "ft_torque"),
+        sensor_ft=sensor_ft,
+        sensor_ft_frame=sensor_ft_frame,
         sensor_wipe=int(model.sensor("wipe_contact").adr[0]) if scene.wipe is not None else None,
         cameras={c.name: model.camera(c.name).id for c in cameras},
         free_bodies=free,

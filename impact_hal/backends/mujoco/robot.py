@@ -19,6 +19,7 @@ from impact_hal.model import panda_spec
 from impact_hal.types import (
     ArmState,
     CameraSpec,
+    RobotSpec,
     Wrench,
 )
 
@@ -44,13 +45,17 @@ class MujocoArm(SimArm):
 
     _sim: MujocoSim
 
+    def __init__(self, sim: MujocoSim, spec: RobotSpec) -> None:
+        super().__init__(sim, spec)
+        self._write = sim.step  # type: ignore[method-assign]  # hot path: no forwarding frame (SimArm._write)
+
     def _read(self) -> ArmState:
-        # Hot path (1 kHz): one fresh block gathered from cached MjData views, validated once by
+        # Hot path (1 kHz): one fresh block gathered from sensordata, validated once by
         # ArmState._from_engine (finite, unit quaternion; read-only views), not field by field.
         sim = self._sim
         block = sim.arm_block()
         try:
-            return _arm_state(block, sim.n_arm, sim.time)
+            return _arm_state(block, sim._n_arm, sim._time)
         except ValidationError:
             if not math.isfinite(float(block[: sim.n_arm].sum())):
                 raise DeviceError(
@@ -89,11 +94,12 @@ class MujocoForceTorque(ForceTorqueSensor):
         self._sim.load()
 
     def _wrench(self) -> tuple[list[float], list[float]]:
-        """([F_ext; tau_ext] 6 floats with the hand's weight removed, R row-major 9 floats);
-        scalar math on Python floats, as this runs every tick."""
+        """([F_ext; tau_ext] 6 floats with the hand's weight removed, the `ft_raw()` floats they
+        came from); scalar math on Python floats, as this runs every tick."""
         sim = self._sim
-        (f0, f1, f2, t0, t1, t2), rot, (cx, cy, cz), (px, py, pz) = sim.ft_raw()
-        r0, r1, r2, r3, r4, r5, r6, r7, r8 = rot
+        raw = sim.ft_raw()
+        # R's columns are the site axes: x = (r0, r3, r6), y = (r1, r4, r7), z = (r2, r5, r8)
+        f0, f1, f2, t0, t1, t2, r0, r3, r6, r1, r4, r7, r2, r5, r8, cx, cy, cz, px, py, pz = raw
         wx, wy, wz = sim.hand_weight
         lx, ly, lz = cx - px, cy - py, cz - pz
         wrench = [
@@ -104,24 +110,25 @@ class MujocoForceTorque(ForceTorqueSensor):
             -(r3 * t0 + r4 * t1 + r5 * t2) - (lz * wx - lx * wz),
             -(r6 * t0 + r7 * t1 + r8 * t2) - (lx * wy - ly * wx),
         ]
-        return wrench, rot
+        return wrench, raw
 
     def _read(self) -> Wrench:
-        w, r = self._wrench()
+        w, raw = self._wrench()
         bias = self._bias
         if bias is not None:  # the tare, stored in the sensor frame: subtract R b
+            r0, r3, r6, r1, r4, r7, r2, r5, r8 = raw[6:15]
             for i in (0, 3):
                 b0, b1, b2 = bias[i], bias[i + 1], bias[i + 2]
-                w[i] -= r[0] * b0 + r[1] * b1 + r[2] * b2
-                w[i + 1] -= r[3] * b0 + r[4] * b1 + r[5] * b2
-                w[i + 2] -= r[6] * b0 + r[7] * b1 + r[8] * b2
+                w[i] -= r0 * b0 + r1 * b1 + r2 * b2
+                w[i + 1] -= r3 * b0 + r4 * b1 + r5 * b2
+                w[i + 2] -= r6 * b0 + r7 * b1 + r8 * b2
         # hot path: validated once as six floats (Wrench._from_engine), not array by array
-        return _wrench_msg(w, self._sim.time)
+        return _wrench_msg(w, self._sim._time)
 
     def _tare(self) -> None:
-        w, r = self._wrench()
-        rot = np.array(r).reshape(3, 3)
-        self._bias = np.concatenate([rot.T @ np.asarray(w[0:3]), rot.T @ np.asarray(w[3:6])]).tolist()
+        w, raw = self._wrench()
+        rot_t = np.array(raw[6:15]).reshape(3, 3)  # rows: the site axes, i.e. R transposed
+        self._bias = np.concatenate([rot_t @ np.asarray(w[0:3]), rot_t @ np.asarray(w[3:6])]).tolist()
 
 
 class MujocoRobot(SimRobot):

@@ -6,10 +6,17 @@ the new state. So every read after a write sees kinematics consistent with `qpos
 `mj_forward`. Force-like quantities (F/T, contact forces, applied torques) are those of the last
 physics step.
 
-Hot path: the numpy views of `MjData` the per-tick reads and writes touch (arm qpos/qvel, motor
-and gravity-compensation forces, the TCP and F/T sensors, the F/T site frame, `ctrl`) are made
+Hot path: the numpy views and indices of `MjData` the per-tick reads and writes touch are made
 once per compiled model (`_views`): `MjData` arrays never move for the life of the `MjData`, and
-every `data.<field>` access otherwise builds a new array object (~0.3-0.5 us each).
+every `data.<field>` access otherwise builds a new array object (~0.3-0.5 us each). The model's
+sensors (builder.py) lay out what a read needs in `sensordata`: the arm block is one gather
+(`sensordata[index]`, a fresh array) plus the gravity compensation added onto its torque slice,
+the F/T reading one contiguous slice's `tolist`. The clock is a Python float kept equal to
+`data.time` without reading it (a cold pybind property read costs ~1.5 us in the loop): set from
+it on compile and reset, then advanced in `step` by the same float addition MuJoCo's `mj_advance`
+makes (`time += opt.timestep` per physics step), so it stays bit-identical. So the clock assumes
+only `step` advances the simulation (and `opt.timestep` is left as compiled); `forward()`
+resyncs it. Per tick the reads make 3 numpy calls (were ~14) and no `MjData` attribute read.
 """
 
 from __future__ import annotations
@@ -34,7 +41,6 @@ WIPE_UPDATE_MOVE = 5e-4  # m (and quaternion units): eraser motion that re-runs 
 
 
 _add = np.add
-_concatenate = np.concatenate
 _step1 = mujoco.mj_step1
 _step2 = mujoco.mj_step2
 
@@ -68,9 +74,12 @@ class MujocoSim(SimState):
         self._eraser_body = -1
         self._wipe_last: tuple[float, ...] | None = None
         self.hand_weight = (0.0, 0.0, 0.0)  # N, world frame: weight of hand + fingers, for the F/T
-        self._arm_views: tuple[np.ndarray, ...] | None = None  # see arm_block()
-        self._ft_views: tuple[np.ndarray, ...] | None = None  # see ft_raw()
-        self._tau_buf = np.zeros(7)
+        self._arm_index: np.ndarray | None = None  # see arm_block()
+        self._tau_slot = slice(14, 21)
+        self._gravcomp = np.zeros(7)
+        self._ft_view: np.ndarray | None = None  # see ft_raw()
+        self._time = 0.0  # data.time as a Python float (see the module doc)
+        self._timestep = 1e-3
         self._n_arm = 7
         self._ctrl_arm: np.ndarray | None = None
         self._ctrl = np.zeros(0)
@@ -107,28 +116,20 @@ class MujocoSim(SimState):
         """The hot path's views of `data` (valid for the life of this `MjData`; see the module doc)."""
         n = layout.n_arm
         self._n_arm = n
-        self._tau_buf = np.zeros(n)
         sd = data.sensordata
+        a = layout.sensor_arm.start  # joint positions n, velocities n, motor forces n
         t = layout.sensor_tcp.start  # framepos 3, framequat w x y z 4, framelinvel 3, frameangvel 3
-        # arm_block() = concatenate(these): q, dq, tau (filled by arm_block), position,
-        # quaternion x y z, quaternion w, linear and angular velocity
-        self._arm_views = (
-            data.qpos[layout.arm_qpos],
-            data.qvel[layout.arm_qvel],
-            self._tau_buf,
-            sd[t : t + 3],
-            sd[t + 4 : t + 7],
-            sd[t + 3 : t + 4],
-            sd[t + 7 : t + 13],
+        # arm_block() = sensordata[this]: q, dq, motor force (+ gravity compensation, added by
+        # arm_block), TCP position, quaternion x y z w, linear and angular velocity
+        self._arm_index = np.array(
+            [*range(a, a + 3 * n), t, t + 1, t + 2, t + 4, t + 5, t + 6, t + 3, *range(t + 7, t + 13)], dtype=np.intp
         )
-        self._motor_force = data.actuator_force[layout.arm_actuators]
+        self._tau_slot = slice(2 * n, 3 * n)
         self._gravcomp = data.qfrc_gravcomp[layout.arm_qvel]
-        self._ft_views = (
-            sd[layout.sensor_ft],
-            data.site_xmat[layout.ft_site],
-            data.subtree_com[layout.hand_body],
-            data.site_xpos[layout.ft_site],
-        )
+        f = layout.sensor_ft.start  # force 3, torque 3, then (sensor_ft_frame) axes 9, com 3, pos 3
+        self._ft_view = sd[f : layout.sensor_ft_frame.stop]
+        self._time = float(data.time)
+        self._timestep = float(model.opt.timestep)
         self._ctrl = data.ctrl
         self._ctrl_arm = data.ctrl[layout.arm_actuators]
         self._gripper_ctrl = layout.gripper_actuator
@@ -182,34 +183,41 @@ class MujocoSim(SimState):
             self.tracker.reset()
         self._wipe_last = None
         mujoco.mj_forward(model, data)
+        self._time = float(data.time)
 
     def forward(self) -> None:
         """Recompute everything derived from qpos/qvel after editing them directly (tests, tools)."""
         model, data, _ = self.require()
         mujoco.mj_forward(model, data)
+        self._time = float(data.time)
 
     # -- hot path ----------------------------------------------------------------------------
 
     def arm_block(self) -> np.ndarray:
         """A fresh float64 array [q, dq, tau, tcp position, tcp quaternion x y z w, tcp linear and
         angular velocity] of the current state (the layout `ArmState._from_engine` takes), with
-        tau = motor force + gravity compensation: one add and one concatenate of cached views."""
-        views = self._arm_views
-        if views is None:
-            self.require()  # raises: not loaded
-            assert views is not None
-        _add(self._motor_force, self._gravcomp, self._tau_buf)
-        return _concatenate(views)
+        tau = motor force + gravity compensation: one gather from `sensordata` and one add.
 
-    def ft_raw(self) -> tuple[list[float], list[float], list[float], list[float]]:
-        """(force 3 + torque 3 in the F/T site frame, site rotation row-major 9, hand subtree centre
-        of mass 3, site position 3) as Python floats, for the F/T sensor's scalar math."""
-        views = self._ft_views
-        if views is None:
+        The values are the `MjData` fields' (the sensors copy qpos, qvel, actuator_force), as of
+        the last step or `forward()`: edit qpos/qvel directly and call `forward()` before reading."""
+        index = self._arm_index
+        if index is None:
             self.require()  # raises: not loaded
-            assert views is not None
-        ft, rot, com, pos = views
-        return ft.tolist(), rot.tolist(), com.tolist(), pos.tolist()
+            raise AssertionError
+        block = self._sensordata[index]
+        tau = block[self._tau_slot]
+        _add(tau, self._gravcomp, tau)
+        return block
+
+    def ft_raw(self) -> list[float]:
+        """21 Python floats, for the F/T sensor's scalar math: force 3 and torque 3 in the F/T site
+        frame, the site's x, y and z axes in the world (the columns of its rotation) 9, the hand
+        subtree's centre of mass 3, the site position 3."""
+        view = self._ft_view
+        if view is None:
+            self.require()  # raises: not loaded
+            raise AssertionError
+        return view.tolist()
 
     def step(self, tau: np.ndarray) -> None:
         """Apply arm torques (gravity excluded) and advance exactly one control period."""
@@ -222,11 +230,16 @@ class MujocoSim(SimState):
             servo.advance(self.control_period)
             self._gripper_written = ref = servo.reference
             self._ctrl[self._gripper_ctrl] = ref
+        dt = self._timestep
         _step2(model, data)
-        for _ in range(self.substeps - 1):
-            _step1(model, data)
-            _step2(model, data)
+        t = self._time + dt  # mj_step2 advances data.time by exactly this addition
+        if self.substeps > 1:
+            for _ in range(self.substeps - 1):
+                _step1(model, data)
+                _step2(model, data)
+                t += dt
         _step1(model, data)
+        self._time = t
         if self._wipe_force >= 0:
             self._update_wipe(data)
 
@@ -278,7 +291,8 @@ class MujocoSim(SimState):
 
     @property
     def time(self) -> float:
-        return float(self.data.time) if self.data is not None else 0.0
+        """Simulated seconds (MuJoCo's `data.time`, cached as a float; 0 before loading)."""
+        return self._time
 
     @property
     def n_arm(self) -> int:
