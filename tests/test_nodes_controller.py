@@ -1,8 +1,12 @@
 """The controller node as a process on loopback: targets move the TCP, the watchdog holds when the
-teleop dies, lockstep is deterministic, bad messages are dropped and counted."""
+teleop dies, lockstep is deterministic, bad messages are dropped and counted. In process: the
+pacers' protocols (lockstep waits inside a period's first tick, timeouts, the wall pacer's
+period), the loop tuning, and the realtime tick (newest target after the read, hooks before
+the tick's publishing, the 100 ms watchdog)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 import time
@@ -16,9 +20,13 @@ pytest.importorskip("zenoh")
 
 from test_nodes_util import MOCK, WIPE, node_procs, wait_for
 
+from impact_hal.errors import ConfigError
 from impact_hal.model import panda_spec
+from impact_hal.nodes.clock import MAX_LAG, LockstepPacer, WallPacer
+from impact_hal.nodes.common import LoopTuning, TargetInbox
+from impact_hal.nodes.controller import ControllerNode, ControllerOptions
 from impact_hal.transport import keys
-from impact_hal.transport.codec import encode
+from impact_hal.transport.codec import Header, encode
 from impact_hal.transport.messages import ControllerDiagnostics, Fault, Health, RobotObservation, Status
 from impact_hal.transport.node import Node
 from impact_hal.transport.session import TransportConfig, free_port, open_session
@@ -204,3 +212,195 @@ def test_malformed_and_wrong_version_targets_are_dropped_and_counted(tmp_path: P
             assert ctrl.stop() == 0
     finally:
         raw.close()
+
+
+# ---------------------------------------------------------------------------- in-process: the tick and the clocks
+
+
+class FakeStepper:
+    """A `Stepper` on a fake clock: records ticks, boundary states and the targets applied."""
+
+    def __init__(self, dt: float = 0.001) -> None:
+        self.dt = dt
+        self.inbox = TargetInbox()
+        self.overruns = 0
+        self.lockstep_timeouts = 0
+        self.boundary_every = 0
+        self.t = 0.0
+        self.applied = 0
+        self.events: list[tuple[str, float]] = []
+        self.stamps: list[float] = []  # stamp of each applied target
+        self.stop_after = 10**9
+        self.stop_in_wait = False
+        self._stopping = False
+
+    @property
+    def stopping(self) -> bool:
+        return self._stopping
+
+    def now(self) -> float:
+        return self.t
+
+    def tick(self, boundary: object | None = None) -> None:
+        self.events.append(("read", self.t))
+        if boundary is not None:
+            picked = boundary(self.t)  # type: ignore[operator]
+            if picked is not None:
+                arrival, stamp = picked
+                self.applied = arrival.n
+                self.stamps.append(stamp)
+        self.events.append(("write", self.t))
+        self.t = round(self.t + self.dt, 9)
+        if len([e for e in self.events if e[0] == "write"]) >= self.stop_after:
+            self._stopping = True
+
+    def publish_boundary(self, state: object) -> None:
+        self.events.append(("boundary", float(state)))  # type: ignore[arg-type]
+        if self.stop_in_wait:
+            self._stopping = True
+
+
+def _header(stamp: float = 0.0) -> Header:
+    return Header(1, 0, 0, 7, 0, stamp, time.monotonic_ns(), 0)
+
+
+def _target(stamp: float) -> ImpedanceTarget:
+    return ImpedanceTarget(Pose([0.3, 0.0, 0.5], [1.0, 0.0, 0.0, 0.0]), stamp)
+
+
+def test_lockstep_waits_inside_the_first_tick_and_applies_the_matching_target() -> None:
+    ctl = FakeStepper()
+    ctl.stop_after = 9  # three 3-tick periods
+    answered: list[float] = []
+
+    def publish_boundary(state: object) -> None:  # the operator answers each boundary at once
+        t = float(state)  # type: ignore[arg-type]
+        ctl.events.append(("boundary", t))
+        if t not in answered:
+            answered.append(t)
+            ctl.inbox.on_target(_target(t - 0.02), _header())  # an old answer: ignored by the matching rule
+            ctl.inbox.on_target(_target(t), _header())
+
+    ctl.publish_boundary = publish_boundary  # type: ignore[method-assign]
+    LockstepPacer(0.003, timeout=1.0).run(ctl)
+    assert ctl.boundary_every == 3 and ctl.lockstep_timeouts == 0
+    assert ctl.stamps == pytest.approx([0.0, 0.003, 0.006])  # restamped t_k
+    # each period: read, then the boundary state (the one just read), the target, write; then 2 more ticks
+    kinds = [k for k, _ in ctl.events]
+    assert kinds[:8] == ["read", "boundary", "write", "read", "write", "read", "write", "read"]
+    assert kinds.count("boundary") == 3
+
+
+def test_lockstep_timeout_runs_on_the_wall_clock_and_resynchronises() -> None:
+    ctl = FakeStepper()
+    ctl.stop_after = 6
+    t0 = time.monotonic()
+    LockstepPacer(0.003, timeout=0.05, start_timeout=0.05).run(ctl)
+    assert ctl.lockstep_timeouts == 1 and ctl.stamps == []
+    assert time.monotonic() - t0 >= 0.05 + 0.003  # the wait, then wall-paced ticks
+    ctl2 = FakeStepper()
+    ctl2.stop_after = 9
+
+    def publish_boundary(s: object) -> None:  # nothing for the first period, then an answer to each
+        t = float(s)  # type: ignore[arg-type]
+        if t >= 0.003 and len(ctl2.stamps) < round(t / 0.003):
+            # the first answer is stamped before its t_k: only an unsynchronised pacer takes it
+            ctl2.inbox.on_target(_target(0.0 if t < 0.005 else t), _header())
+
+    ctl2.publish_boundary = publish_boundary  # type: ignore[method-assign]
+    LockstepPacer(0.003, timeout=0.02, start_timeout=0.02).run(ctl2)
+    assert ctl2.lockstep_timeouts == 1
+    assert ctl2.stamps == pytest.approx([0.003, 0.006])  # resynchronised on the next period
+
+
+def test_lockstep_stop_while_waiting_ends_the_tick_before_its_write() -> None:
+    ctl = FakeStepper()
+    ctl.stop_in_wait = True
+    LockstepPacer(0.003, timeout=0.0).run(ctl)
+    assert [k for k, _ in ctl.events] == ["read", "boundary"]
+
+
+def test_wall_pacer_keeps_the_period_and_counts_a_long_stall() -> None:
+    ctl = FakeStepper(dt=0.002)
+    ctl.stop_after = 50
+    walls: list[float] = []
+    tick = ctl.tick
+
+    def timed_tick(boundary: object | None = None) -> None:
+        walls.append(time.monotonic())
+        if len(walls) == 20:
+            time.sleep(MAX_LAG + 0.02)  # a stall beyond MAX_LAG: dropped, not caught up
+        tick(boundary)
+
+    ctl.tick = timed_tick  # type: ignore[method-assign]
+    WallPacer(spin=2e-4).run(ctl)
+    assert ctl.overruns == 1
+    gaps = np.diff(walls[25:])
+    assert abs(float(np.median(gaps)) - 0.002) < 2e-4
+    with pytest.raises(ConfigError):
+        WallPacer(spin=-1.0)
+
+
+def test_loop_tuning_applies_and_restores() -> None:
+    import gc
+    import sys
+
+    interval, enabled = sys.getswitchinterval(), gc.isenabled()
+    with LoopTuning(switch_interval=1e-4) as tuning:
+        assert sys.getswitchinterval() == pytest.approx(1e-4)
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+        assert "gc frozen, collected between ticks" in tuning.applied
+        junk = []
+        for _ in range(3000):  # cycles: only a collection frees them
+            a: list[object] = []
+            a.append(a)
+            junk.append(a)
+        del junk, a
+        tuning.collect()
+        assert sum(tuning.collections) >= 1
+    assert sys.getswitchinterval() == pytest.approx(interval)
+    assert gc.isenabled() == enabled and gc.get_freeze_count() == 0
+
+
+@pytest.fixture
+def mock_node(port: int) -> Iterator[ControllerNode]:
+    from impact_hal.config import ImpactConfig
+
+    config = dataclasses.replace(ImpactConfig(robot=ROBOT), cameras=())
+    node = ControllerNode(
+        config,
+        ControllerOptions(state_rate=1000.0, camera_fps=0.0),
+        name="controller_inproc",
+        transport=TransportConfig(port=port),
+    )
+    yield node
+    node.on_stop()
+    node.close()
+
+
+def test_realtime_tick_takes_the_newest_target_and_hooks_before_publishing(mock_node: ControllerNode) -> None:
+    node = mock_node
+    order: list[str] = []
+    put = node._state_pub.put
+    node._state_pub.put = lambda msg: (order.append("state"), put(msg))[1]  # type: ignore[method-assign]
+    node.target_hooks.append(lambda a: order.append(f"hook {a.n}"))
+    node.tick()
+    assert order == ["state"]
+    home = node.loop.last_state.tcp_pose  # type: ignore[union-attr]
+    for dx in (0.01, 0.02):  # two targets between ticks: the newest wins
+        pose = Pose(home.position + np.array([dx, 0.0, 0.0]), home.quaternion)
+        node.inbox.on_target(ImpedanceTarget(pose, 123.0), _header())
+    before = node.now()
+    node.tick()
+    assert order == ["state", "hook 2", "state"]  # hook right after the torque, then the tick's state
+    target = node.loop.target
+    assert target.pose.position[0] == pytest.approx(home.position[0] + 0.02)
+    assert before - 0.01 < target.stamp <= before  # restamped: its arrival in backend time
+    node.tick()
+    assert order[-1] == "state"  # no new target: no hook
+    # the watchdog: holds once the newest target is older than 0.1 s of backend time
+    ticks = 0
+    while not node.controller.holding and ticks < 200:
+        node.tick()
+        ticks += 1
+    assert node.controller.holding and 98 <= ticks <= 101

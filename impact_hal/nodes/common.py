@@ -1,5 +1,6 @@
 """Pieces the node processes share: config + transport from the command line, logging, a
-latest-wins target inbox, and a worker thread for publishing off the control thread.
+latest-wins target inbox, a worker thread for publishing off the control thread, and the
+process / thread settings of a latency-critical loop (`LoopTuning`).
 
 Nothing here imports zenoh or a simulator; the node modules do, when they run.
 """
@@ -7,10 +8,13 @@ Nothing here imports zenoh or a simulator; the node modules do, when they run.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import gc
 import itertools
 import logging
 import os
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -24,6 +28,7 @@ from impact_hal.types import ImpedanceTarget
 
 __all__ = [
     "Arrival",
+    "LoopTuning",
     "TargetInbox",
     "Worker",
     "add_common_arguments",
@@ -86,13 +91,16 @@ class TargetInbox:
         self.event = threading.Event()
 
     def on_target(self, msg: ImpedanceTarget, header: Header) -> None:
-        """Subscriber callback (a Zenoh thread)."""
+        """Subscriber callback (a Zenoh thread): one reference swap, then the bookkeeping."""
         now = time.monotonic()
         self._slot = Arrival(msg, header, now, next(self._counter))
-        if len(self._sources) > 64:
-            self._sources.clear()
-        self._sources[header.source] = now
-        self.event.set()
+        sources = self._sources
+        if len(sources) > 64:
+            sources.clear()
+        sources[header.source] = now
+        event = self.event
+        if not event.is_set():  # set() takes the condition's lock; a reader clears it before waiting
+            event.set()
 
     @property
     def latest(self) -> Arrival | None:
@@ -149,3 +157,148 @@ class Worker:
         except queue.Full:
             return
         self._thread.join(timeout)
+
+
+# ---------------------------------------------------------------------------- loop tuning
+
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30  # prctl(2), per thread
+LOOP_TIMER_SLACK_NS = 1_000  # Linux's default is 50 us: every sleep would overshoot by ~60 us
+LOOP_SWITCH_INTERVAL = 2e-4  # s; CPython's default is 5 ms
+
+
+def _prctl() -> Callable[..., int] | None:
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):  # pragma: no cover - a libc without prctl
+        return None
+    fn.restype = ctypes.c_int
+    fn.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    return fn  # type: ignore[no-any-return]
+
+
+class LoopTuning:
+    """Settings for the thread that runs a latency-critical loop (the controller's 1 kHz loop):
+    enter it on that thread, after setup; leaving restores everything.
+
+    - **Timer slack** of the thread 1 us (Linux: 50 us by default, by which every sleep to a
+      deadline overshoots).
+    - **GIL switch interval** `switch_interval` (CPython: 5 ms). Another thread that wants the
+      GIL gets it within this much of a thread that runs Python without blocking (ticks caught
+      up back to back, a camera frame): the target subscriber waited up to 5 ms behind those.
+    - **Garbage collection** off the critical path: what setup allocated is frozen
+      (`gc.freeze`, never traversed again) and automatic collection is disabled, because it
+      runs inside whichever allocation crosses the threshold: mid-tick or in the target
+      subscriber. The loop calls `collect()` where it would otherwise sleep (after a tick's
+      publishing), which runs the collection automatic GC would have run by then (same
+      thresholds and generations), on its own schedule.
+    - **SCHED_FIFO** at `rt_priority` for the thread (0: leave the scheduling alone). Needs
+      CAP_SYS_NICE or an rtprio limit; without, a warning and normal scheduling. On a loaded
+      machine it removes the scheduler's multi-millisecond wake-up delays of the loop, as
+      libfranka's realtime config does for its control thread.
+
+    Every setting is best effort: what the platform does not allow is skipped (`applied` lists
+    what took effect).
+    """
+
+    def __init__(
+        self,
+        *,
+        switch_interval: float | None = LOOP_SWITCH_INTERVAL,
+        timer_slack_ns: int | None = LOOP_TIMER_SLACK_NS,
+        quiet_gc: bool = True,
+        rt_priority: int = 0,
+    ) -> None:
+        self.switch_interval = switch_interval
+        self.timer_slack_ns = timer_slack_ns
+        self.quiet_gc = quiet_gc
+        self.rt_priority = int(rt_priority)
+        self.applied: list[str] = []
+        self.collections = [0, 0, 0]
+        self._undo: list[Callable[[], object]] = []
+        self._gc_on = False
+        self._thresholds = (700, 10, 10)
+
+    def __enter__(self) -> LoopTuning:
+        self.applied = []
+        if self.timer_slack_ns is not None:
+            self._timer_slack(self.timer_slack_ns)
+        if self.switch_interval is not None:
+            old = sys.getswitchinterval()
+            sys.setswitchinterval(self.switch_interval)
+            self._undo.append(lambda: sys.setswitchinterval(old))
+            self.applied.append(f"switch interval {self.switch_interval * 1e6:.0f} us")
+        if self.quiet_gc:
+            self._freeze_gc()
+        if self.rt_priority > 0:
+            self._fifo(self.rt_priority)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._gc_on = False
+        while self._undo:
+            try:
+                self._undo.pop()()
+            except Exception:  # pragma: no cover - restoring is best effort
+                log.debug("loop tuning: restoring a setting failed", exc_info=True)
+
+    def collect(self) -> None:
+        """Run the garbage collection that is due, if any (cheap when none is)."""
+        if not self._gc_on:
+            return
+        c0, c1, c2 = gc.get_count()
+        t0, t1, t2 = self._thresholds
+        if c0 <= t0:
+            return
+        gen = 2 if c2 > t2 else 1 if c1 > t1 else 0  # as automatic collection picks
+        gc.collect(gen)
+        self.collections[gen] += 1
+
+    def freeze(self) -> None:
+        """Freeze what exists now as well (cheap: no collection); for what the first tick loaded
+        lazily (a JIT cache, first-call paths), which would otherwise be traversed by every
+        full collection of the run."""
+        if self._gc_on:
+            gc.freeze()
+
+    def _timer_slack(self, ns: int) -> None:
+        prctl = _prctl()
+        if prctl is None:
+            return
+        old = prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        if old < 0 or prctl(_PR_SET_TIMERSLACK, max(1, ns), 0, 0, 0) != 0:
+            return
+        self._undo.append(lambda: prctl(_PR_SET_TIMERSLACK, old, 0, 0, 0))
+        self.applied.append(f"timer slack {ns} ns")
+
+    def _freeze_gc(self) -> None:
+        was_enabled = gc.isenabled()
+        threshold = gc.get_threshold()
+        self._thresholds = (max(1, threshold[0]), max(1, threshold[1]), max(1, threshold[2]))
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        self._gc_on = True
+
+        def undo() -> None:
+            gc.unfreeze()
+            if was_enabled:
+                gc.enable()
+
+        self._undo.append(undo)
+        self.applied.append("gc frozen, collected between ticks")
+
+    def _fifo(self, priority: int) -> None:
+        if not hasattr(os, "sched_setscheduler"):
+            log.warning("SCHED_FIFO is not available on this platform: normal scheduling")
+            return
+        try:
+            policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+            lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(max(priority, lo), hi)))
+        except OSError as exc:
+            log.warning("cannot run the loop at SCHED_FIFO %d (%s): normal scheduling", priority, exc)
+            return
+        self._undo.append(lambda: os.sched_setscheduler(0, policy, param))
+        self.applied.append(f"SCHED_FIFO {priority}")

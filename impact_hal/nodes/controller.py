@@ -8,10 +8,14 @@
   error, target age, fault bits; `diagnostics_rate` Hz and at once whenever holding starts or
   ends), ``camera/<name>`` (`CameraFrame`, `camera_fps`, cameras staggered) and ``health``.
 
-The loop never waits on Zenoh: state and diagnostics are encoded and put with congestion DROP
-from the loop thread (tens of microseconds); camera frames are rendered between ticks (a
-simulator can only render its own state, on its thread) and handed to a worker thread that
-encodes and sends them; the subscriber only stores the newest target (`TargetInbox`).
+The loop never waits on Zenoh. A tick is ``read -> newest target -> compute -> write`` (in
+realtime the target is taken after the read, so one that arrives while the loop sleeps or
+`read` blocks is in the next torque); then, off that critical section, the tick's state and
+diagnostics are encoded and put with congestion DROP from the loop thread (tens of
+microseconds), and any due garbage collection runs (`LoopTuning`). Camera frames are rendered
+between ticks (a simulator can only render its own state, on its thread) and handed to a worker
+thread that encodes and sends them; the subscriber only decodes and stores the newest target
+(`TargetInbox`: one reference swap).
 
 Watchdog: a target is restamped with its arrival time in the backend clock (realtime: now
 minus the time it waited; lockstep: the period's start), and the controller's own
@@ -41,9 +45,11 @@ import numpy as np
 from impact_hal.config import ImpactConfig, create_robot
 from impact_hal.control import ControlDiagnostics, ControlLoop, build_controller
 from impact_hal.errors import ConfigError, ImpactError
-from impact_hal.nodes.clock import make_pacer
+from impact_hal.nodes.clock import SPIN, Boundary, make_pacer
 from impact_hal.nodes.common import (
+    LOOP_SWITCH_INTERVAL,
     Arrival,
+    LoopTuning,
     TargetInbox,
     Worker,
     add_common_arguments,
@@ -95,16 +101,21 @@ class ControllerOptions:
     sim_seconds: float = 0.0  # stop after this much backend time (0 = until signalled)
     seed: int | None = None  # scene seed for the reset (default: the config's)
     summary: Path | None = None  # write the run summary (JSON) here at exit
+    tuning: bool = True  # LoopTuning on the loop thread: timer slack, GIL switch interval, quiet GC
+    rt_priority: int = 0  # SCHED_FIFO priority of the loop thread (0: normal scheduling)
+    spin: float = SPIN  # s before each realtime deadline spent yielding instead of sleeping (0: sleep)
 
     def __post_init__(self) -> None:
         for name in ("state_rate", "diagnostics_rate"):
             if not getattr(self, name) > 0.0:
                 raise ConfigError(f"{name} must be > 0 Hz, got {getattr(self, name)}")
-        for name in ("camera_fps", "lockstep_timeout", "start_timeout", "sim_seconds"):
+        for name in ("camera_fps", "lockstep_timeout", "start_timeout", "sim_seconds", "spin"):
             if not getattr(self, name) >= 0.0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.target_timeout is not None and not self.target_timeout > 0.0:
             raise ConfigError(f"target_timeout must be > 0 s, got {self.target_timeout}")
+        if not 0 <= self.rt_priority <= 99:
+            raise ConfigError(f"rt_priority must be in [0, 99] (0: normal scheduling), got {self.rt_priority}")
 
 
 def faults_of(diag: ControlDiagnostics, sources: int = 1) -> Fault:
@@ -196,15 +207,19 @@ class ControllerNode(Node):
         self.target_timeout = timeout
         self.controller = build_controller(self.robot.spec, config.controller, safety)
         self.dt = float(self.robot.control_period)
+        if self.simulated:
+            self._warm_up(build_controller(self.robot.spec, config.controller, safety))
         self._state_every = max(1, round(1.0 / (opts.state_rate * self.dt)))
-        diag_every = max(1, round(1.0 / (opts.diagnostics_rate * self.dt)))
-        self.loop = ControlLoop(
-            self.robot,
-            self.controller,
-            on_tick=[self._on_tick],
-            publish=self._on_diagnostics,
-            publish_every=diag_every,
-        )
+        self._diag_every = diag_every = max(1, round(1.0 / (opts.diagnostics_rate * self.dt)))
+        # The loop asks `_provide` for a new target between its read and its compute: realtime,
+        # the newest one; lockstep, on a period's first tick, the pacer's boundary (publish the
+        # state just read, wait for the period's target). The tick hook only records the tick;
+        # its publishing runs after the tick returns (`_after_tick`), off the critical section.
+        self._realtime = opts.clock == "realtime"
+        self._boundary: Boundary | None = None
+        self.loop = ControlLoop(self.robot, self.controller, target_provider=self._provide, on_tick=[self._on_tick])
+        self._tick_args: tuple[int, ArmState, np.ndarray] | None = None
+        self._tuning: LoopTuning | None = None
         robot_name = self.robot_name = config.robot
         qos = self._qos.get
         self._state_pub = self.publisher(keys.state(robot_name), RobotObservation, qos=qos("state"))
@@ -219,7 +234,9 @@ class ControllerNode(Node):
         self.worker = Worker(f"{self.name}-publish")
         self.inbox = TargetInbox()
         self.subscribe(keys.target(robot_name), ImpedanceTarget, self.inbox.on_target, with_header=True)
-        self._pacer = make_pacer(opts.clock, self.simulated, opts.period, opts.lockstep_timeout, opts.start_timeout)
+        self._pacer = make_pacer(
+            opts.clock, self.simulated, opts.period, opts.lockstep_timeout, opts.start_timeout, opts.spin
+        )
         # run state (read by the health thread: plain ints / floats)
         self.boundary_every = 0
         self.lockstep_timeouts = 0
@@ -237,7 +254,10 @@ class ControllerNode(Node):
         self._peak_force = 0.0
         self._failure = ""
         self._wall0 = time.monotonic()
-        self.target_hooks: list[Callable[[Arrival], None]] = []  # called after the first tick using a target
+        # called right after the first tick using a target returns (torque written, before the
+        # tick's publishing): the transport benchmark's clock
+        self.target_hooks: list[Callable[[Arrival], None]] = []
+        self.picked_at = 0.0  # CLOCK_MONOTONIC s when the loop took the newest target
         self._ready = True
         log.info(
             "%s: %s backend, clock %s, state %.0f Hz, diagnostics %.0f Hz, cameras %s at %.0f fps, "
@@ -252,6 +272,20 @@ class ControllerNode(Node):
             timeout,
         )
 
+    def _warm_up(self, spare: Any) -> None:
+        """Run a spare controller on the current state, without and with a target, so that what
+        its first compute loads lazily (a JIT kernel's cache, first-call paths: ~0.6 s seen)
+        happens here and not in the first tick, which would overrun. Simulation only: a state
+        read does not advance it; a real arm's first read belongs to the loop."""
+        robot = self.robot
+        assert robot is not None
+        state, wrench = robot.arm.read(), robot.ft.read()
+        try:
+            spare.compute(state, None, wrench, self.dt)
+            spare.compute(state, ImpedanceTarget(state.tcp_pose, state.stamp), wrench, self.dt)
+        except Exception as exc:  # the loop will meet the same error, with its own handling
+            log.debug("%s: controller warm-up failed: %r", self.name, exc)
+
     # ------------------------------------------------------------ the pacer's API
 
     def state_matched(self) -> bool:
@@ -265,59 +299,92 @@ class ControllerNode(Node):
     def now(self) -> float:
         return self.robot.now()  # type: ignore[union-attr]
 
-    def apply(self, arrival: Arrival, stamp: float) -> None:
-        """Make `arrival`'s target the one the loop tracks, stamped `stamp` (its arrival, backend time)."""
+    def _adopt(self, arrival: Arrival, stamp: float) -> ImpedanceTarget:
+        """`arrival`'s target, restamped `stamp` (its arrival in backend time), as the one in use."""
         target = arrival.target
         if target.stamp != stamp:
             target = dataclasses.replace(target, stamp=stamp)
-        self.loop.set_target(target)
         self._applied = arrival.n
         self._arrival_stamp = stamp
         self._new_arrival = arrival
+        return target
 
-    def apply_latest(self) -> None:
-        """Realtime: take the newest target if it is new, stamped with its arrival in backend time."""
-        a = self.inbox.latest
-        if a is not None and a.n != self._applied:
-            waited = time.monotonic() - a.mono
-            self.apply(a, self.now() - (waited if waited > 0.0 else 0.0))
+    def _provide(self, state: ArmState) -> ImpedanceTarget | None:
+        """The loop's target provider (after `read`, before the compute): a new target or None."""
+        boundary = self._boundary
+        if boundary is not None:  # lockstep, a period's first tick
+            self._boundary = None
+            picked = boundary(state)
+            if picked is None:
+                return None
+            self.picked_at = time.monotonic()
+            return self._adopt(*picked)
+        if not self._realtime:
+            return None
+        a = self.inbox.latest  # realtime: the newest target if it is new, stamped with its arrival
+        if a is None or a.n == self._applied:
+            return None
+        self.picked_at = mono = time.monotonic()
+        waited = mono - a.mono  # in the inbox: its arrival is now minus that, in backend time
+        return self._adopt(a, self.now() - (waited if waited > 0.0 else 0.0))
 
-    def tick(self) -> None:
-        """One control tick, then the camera frames due and the sim-time limit."""
-        loop = self.loop
-        loop.step()
+    def tick(self, boundary: Boundary | None = None) -> None:
+        """One control tick (read, new target, compute, write), the target hooks, then the
+        tick's publishing, the camera frames due, the sim-time limit and any due collection."""
+        self._boundary = boundary
+        try:
+            self.loop.step()
+        finally:
+            self._boundary = None
         arrival = self._new_arrival
         if arrival is not None:
             self._new_arrival = None
             for hook in self.target_hooks:
                 hook(arrival)
-        now = loop.last_state.stamp + self.dt  # type: ignore[union-attr]
+        self._after_tick()
+        now = self.loop.last_state.stamp + self.dt  # type: ignore[union-attr]
         if now + 1e-9 >= self._cams.next_due:
             self._render(self._cams.due(now))
         stop_at = self.options.sim_seconds
         if stop_at and now + 1e-9 >= stop_at:
             self.stop()
+        tuning = self._tuning
+        if tuning is not None:
+            if self.loop.ticks == 1:
+                tuning.freeze()  # what the first tick loaded lazily
+            tuning.collect()
 
-    def publish_boundary(self) -> None:
-        """Lockstep: publish the state at the start of a period (what the operator answers)."""
-        robot = self.robot
-        assert robot is not None
-        self._publish_state(robot.arm.read(), robot.ft.read())
+    def publish_boundary(self, state: ArmState) -> None:
+        """Lockstep: publish `state`, the one at the start of a period (what the operator answers)."""
+        self._publish_state(state, self.robot.ft.read())  # type: ignore[union-attr]
 
     # ------------------------------------------------------------ per tick
 
     def _on_tick(self, n: int, state: ArmState, applied: np.ndarray) -> None:
-        tau = applied.tolist()
-        prev = self._tau_prev
-        big = max(abs(x) for x in tau)
-        step = max(abs(x - p) for x, p in zip(tau, prev, strict=True))
+        """The loop's tick hook, right after `write`: only remember the tick."""
+        self._tick_args = (n, state, applied)
+
+    def _after_tick(self) -> None:
+        """The tick's bookkeeping and publishing, after the torque is written."""
+        args = self._tick_args
+        if args is None:  # pragma: no cover - the loop always calls the hook
+            return
+        self._tick_args = None
+        n, state, applied = args
+        tau = applied.tolist()  # Python floats: cheaper than numpy calls on 7 elements
+        d = [x - p for x, p in zip(tau, self._tau_prev, strict=True)]
+        big = max(max(tau), -min(tau))
+        step = max(max(d), -min(d))
         self._tau_prev = tau
         if big > self.tau_max_abs:
             self.tau_max_abs = big
         if step > self.tau_max_step:
             self.tau_max_step = step
+        loop = self.loop
         if n % self._state_every == 0 and not (self.boundary_every and n % self.boundary_every == 0):
-            self._publish_state(state, self.loop.last_wrench)  # type: ignore[arg-type]
+            self._publish_state(state, loop.last_wrench)  # type: ignore[arg-type]
+        if n % self._diag_every == 0:
+            self._on_diagnostics(state, loop.last_wrench, self.controller.diagnostics())  # type: ignore[arg-type]
         holding = self.controller.holding
         if holding != self._holding:
             self._holding = holding
@@ -409,11 +476,21 @@ class ControllerNode(Node):
 
     def spin(self) -> None:
         self._wall0 = time.monotonic()
+        opts = self.options
+        tuning = LoopTuning(rt_priority=opts.rt_priority) if opts.tuning else None
         try:
-            self._pacer.run(self)
+            if tuning is None:
+                self._pacer.run(self)
+                return
+            with tuning:
+                log.info("%s: loop thread: %s", self.name, ", ".join(tuning.applied) or "no tuning applied")
+                self._tuning = tuning
+                self._pacer.run(self)
         except Exception as exc:
             self._failure = f"control loop failed: {type(exc).__name__}: {exc}"
             raise
+        finally:
+            self._tuning = None
 
     def summary(self) -> dict[str, Any]:
         """What the run did (JSON-ready): time, final state, task state, stiffness, limits, counters."""
@@ -492,6 +569,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sim-seconds", type=float, default=d.sim_seconds, help="stop after this backend time (0: never)")
     p.add_argument("--seed", type=int, default=None, help="scene seed of the reset (default: the config's)")
     p.add_argument("--summary", type=Path, default=None, help="write the run summary JSON here at exit")
+    p.add_argument(
+        "--rt-priority", type=int, default=d.rt_priority, help="SCHED_FIFO priority of the loop thread (0: none)"
+    )
+    p.add_argument(
+        "--no-tuning",
+        action="store_true",
+        help=f"leave timer slack, GIL switch interval ({LOOP_SWITCH_INTERVAL * 1e6:.0f} us) and GC as they are",
+    )
+    p.add_argument("--spin", type=float, default=d.spin, help="realtime: s before each deadline spent yielding")
     return p
 
 
@@ -512,6 +598,9 @@ def main(argv: list[str] | None = None) -> int:
             sim_seconds=args.sim_seconds,
             seed=args.seed,
             summary=args.summary,
+            tuning=not args.no_tuning,
+            rt_priority=args.rt_priority,
+            spin=args.spin,
         )
         node = ControllerNode(
             config, options, name=args.name, transport=node_transport(config, args), handle_signals=True
