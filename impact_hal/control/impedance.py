@@ -189,7 +189,25 @@ class CartesianImpedanceController:
         pin.computeAllTerms(self._pmodel, self._pdata, spec.q_home, np.zeros(n))
         self._m = self._pdata.M
         self._nle = self._pdata.nle
+        self._warm_up()
         self.reset()
+
+    def _warm_up(self) -> None:
+        """Compile (or load from numba's cache: ~0.5 s) the kernels now, on scratch buffers, so
+        that the first tick does not take that long: on FCI it would break the 1 kHz deadline."""
+        n, st = self._n, self._stage
+        st[:] = 0.0
+        st[:n] = self.spec.q_home
+        st[3 * n + 6] = 1.0  # a unit quaternion
+        jac = self._pin.getFrameJacobian(self._pmodel, self._pdata, self._fid, self._lwa)
+        c = self._c.copy()
+        c[kern.C_QD + 3] = 1.0
+        c[kern.C_DT] = 1e-3
+        law = self.law.s.copy()
+        law[kern.L_KIND] = kern.LAW_ADAPTIVE if self.law.kernel_kind == kern.LAW_EXTERNAL else self.law.kernel_kind
+        kern.tick(self._stage_ro, self._m, self._nle, jac, self._zero3, c, law)
+        if self.law.kernel_kind == kern.LAW_EXTERNAL:
+            kern.errors(self._stage_ro, self._zero3, c)
 
     # ------------------------------------------------------------------ state
 

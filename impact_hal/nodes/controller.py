@@ -207,8 +207,6 @@ class ControllerNode(Node):
         self.target_timeout = timeout
         self.controller = build_controller(self.robot.spec, config.controller, safety)
         self.dt = float(self.robot.control_period)
-        if self.simulated:
-            self._warm_up(build_controller(self.robot.spec, config.controller, safety))
         self._state_every = max(1, round(1.0 / (opts.state_rate * self.dt)))
         self._diag_every = diag_every = max(1, round(1.0 / (opts.diagnostics_rate * self.dt)))
         # The loop asks `_provide` for a new target between its read and its compute: realtime,
@@ -271,20 +269,6 @@ class ControllerNode(Node):
             opts.camera_fps,
             timeout,
         )
-
-    def _warm_up(self, spare: Any) -> None:
-        """Run a spare controller on the current state, without and with a target, so that what
-        its first compute loads lazily (a JIT kernel's cache, first-call paths: ~0.6 s seen)
-        happens here and not in the first tick, which would overrun. Simulation only: a state
-        read does not advance it; a real arm's first read belongs to the loop."""
-        robot = self.robot
-        assert robot is not None
-        state, wrench = robot.arm.read(), robot.ft.read()
-        try:
-            spare.compute(state, None, wrench, self.dt)
-            spare.compute(state, ImpedanceTarget(state.tcp_pose, state.stamp), wrench, self.dt)
-        except Exception as exc:  # the loop will meet the same error, with its own handling
-            log.debug("%s: controller warm-up failed: %r", self.name, exc)
 
     # ------------------------------------------------------------ the pacer's API
 
