@@ -1,4 +1,4 @@
-"""Imp-ACT network: shapes at the paper's size, masking, loss, inference fusion, backbone weights."""
+"""Imp-ACT network: shapes at the paper's size, masking, loss, inference fusion, FLOP count, backbone weights."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from impact_hal.learning.config import ACTConfig
-from impact_hal.learning.model import ACTOutput, ImpACT, ResNet, act_loss, sinusoidal_2d
+from impact_hal.learning.model import ACTOutput, ImpACT, ResNet, act_loss, count_flops, sinusoidal_2d
 
 TINY = {
     "dim_model": 32,
@@ -114,6 +114,78 @@ def test_inference_fusion_and_uint8_input_match() -> None:
         fused = model.prepare_for_inference()(images, state).actions
     torch.testing.assert_close(as_float, ref, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(fused, ref, rtol=1e-4, atol=1e-4)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    assert model.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        # [0, 1] floats, and a channels-last view of (B, N, H, W, 3) frames (what the policy passes)
+        torch.testing.assert_close(model(images.float() / 255.0, state).actions, ref, rtol=1e-4, atol=1e-4)
+        hwc = images.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+        torch.testing.assert_close(model(hwc, state).actions, fused)
+    assert model.prepare_for_inference() is model  # idempotent: nothing is folded twice
+    with torch.no_grad():
+        torch.testing.assert_close(model(images, state).actions, fused)
+
+
+def test_policy_query_matches_the_eval_model() -> None:
+    """`predict_chunk` (fused model, channels-last frames, or frames resized as in training) gives
+    the unfused eval model's chunk in original units."""
+    import numpy as np
+
+    from impact_hal.learning.data import images_to_tensor
+    from impact_hal.learning.normalize import Normalizer
+    from impact_hal.learning.policy import ImpACTPolicy
+
+    torch.manual_seed(3)
+    cfg = ACTConfig(**TINY)
+    model = ImpACT(cfg)
+    images_t, state_t, actions, pad = _inputs(4, cfg)
+    for _ in range(2):
+        model(images_t, state_t, actions, pad)
+    ref_model = ImpACT(cfg).eval()
+    ref_model.load_state_dict(model.state_dict())
+    rng = np.random.default_rng(0)
+    norm = Normalizer(
+        {
+            cfg.state_key: {"mean": rng.normal(size=cfg.state_dim), "std": rng.uniform(0.5, 2, cfg.state_dim)},
+            cfg.action_key: {"mean": rng.normal(size=cfg.action_dim), "std": rng.uniform(0.5, 2, cfg.action_dim)},
+        }
+    )
+    policy = ImpACTPolicy(model, norm)
+    state = rng.normal(size=cfg.state_dim)
+    st = torch.from_numpy(norm.normalize(cfg.state_key, state).astype(np.float32))[None]
+    for hw in (cfg.image_size, (96, 128)):  # as configured; twice as large (resized)
+        frames = {c: rng.integers(0, 256, (*hw, 3), dtype=np.uint8) for c in cfg.camera_names}
+        with torch.no_grad():
+            out = ref_model(images_to_tensor(frames, cfg.camera_names, cfg.image_size)[None], st).actions[0]
+        ref = norm.unnormalize(cfg.action_key, out.double().numpy())
+        np.testing.assert_allclose(policy.predict_chunk(frames, state), ref, rtol=1e-4, atol=1e-4)
+    with pytest.raises(KeyError, match="no image for camera"):
+        policy.predict_chunk({"wrist": frames["wrist"]}, state)
+    with pytest.raises(ValueError, match="uint8"):
+        policy.predict_chunk({c: f.astype(np.float32) for c, f in frames.items()}, state)
+
+
+def test_flop_count_matches_torch_counter_and_attention_formula() -> None:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    cfg = ACTConfig(**TINY)
+    model = ImpACT(cfg).eval()
+    images, state, _, _ = _inputs(1, cfg)
+    flops = count_flops(model, images, state)
+    with FlopCounterMode(display=False) as counter:
+        model(images, state)
+    # convs and linears: torch's own counter (it does not see the CPU attention kernel)
+    assert flops["total"] - flops["attention"] == counter.get_total_flops()
+    d, chunk = cfg.dim_model, cfg.chunk_size
+    fh, fw = (-(-n // 32) for n in cfg.image_size)  # stride-32 feature map, rounded up
+    tokens = 2 + cfg.n_cameras * fh * fw
+    per_pair = 4 * d  # q k^T and attn v, 2 FLOP per multiply-add
+    expected = per_pair * (cfg.n_encoder_layers * tokens**2 + cfg.n_decoder_layers * (chunk**2 + chunk * tokens))
+    assert flops["attention"] == expected
+    assert flops["total"] == flops["backbone"] + flops["transformer"] and flops["backbone"] > 0
+    with FlopCounterMode(display=False) as counter:
+        model.backbone(model._prep_images(images))
+    assert flops["backbone"] == counter.get_total_flops()
 
 
 def test_position_embedding_2d() -> None:

@@ -53,6 +53,10 @@ STATE_FLAG = 17
 # "cpu_fast" is the same architecture made ~15x cheaper for CPU-only deployment at 50 Hz:
 # frames downsampled 2x before a half-width ResNet-18, a 256-wide transformer. It is a different
 # (smaller) model, trained with the same recipe; it cannot use ImageNet ResNet weights.
+# Per query (2 cameras; `count_flops`, `bench/policy.py`): paper 17.9 GFLOP at 240x320 and
+# 69.7 at 480x640, compute-bound at ~90 GFLOP/s on a 2-core AVX2 CPU (>= 200 / 770 ms);
+# cpu_fast 1.14 GFLOP, ~27 ms there. A full-width ResNet-18 (the ImageNet-loadable one) on the
+# same 120x160 frames is 3.2 GFLOP, ~56 ms: over a 40 ms budget on such a CPU.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu_fast": {"image_size": (120, 160), "backbone_width": 32, "dim_model": 256, "dim_feedforward": 1024},

@@ -36,6 +36,7 @@ __all__ = [
     "ImpACT",
     "ResNet",
     "act_loss",
+    "count_flops",
     "load_backbone_weights",
     "sinusoidal_1d",
     "sinusoidal_2d",
@@ -428,7 +429,8 @@ class ImpACT(nn.Module):
         return pos
 
     def _prep_images(self, images: Tensor) -> Tensor:
-        """(B, N, 3, H, W) uint8 or [0, 1] float -> (B*N, 3, H, W) ImageNet-normalised float."""
+        """(B, N, 3, H, W) uint8 or [0, 1] float -> (B*N, 3, H, W) ImageNet-normalised float (a fused
+        model: centred ``x - 255 * mean``, channels-last; its first conv does the scaling)."""
         if images.dim() != 5 or images.shape[1] != self.config.n_cameras or images.shape[2] != 3:
             raise ValueError(
                 f"images: expected (B, {self.config.n_cameras}, 3, H, W) for cameras {self.config.camera_names}, "
@@ -437,11 +439,15 @@ class ImpACT(nn.Module):
         b, n, c, h, w = images.shape
         x = images.reshape(b * n, c, h, w)
         dtype = self.img_mean.dtype
-        x = x.to(dtype).div_(255.0) if x.dtype == torch.uint8 else x.to(dtype)
-        x = (x - self.img_mean) / self.img_std
         if self.fused:
+            # conv1 absorbed 1 / (255 * std) (see `prepare_for_inference`): one pass, uint8 -> float
+            # and centring at once, straight into the channels-last layout the backbone runs in
             x = x.contiguous(memory_format=torch.channels_last)
-        return x
+            if x.dtype != torch.uint8:
+                x = x.to(dtype) * 255.0
+            return torch.sub(x, self.img_shift).contiguous(memory_format=torch.channels_last)
+        x = x.to(dtype).div_(255.0) if x.dtype == torch.uint8 else x.to(dtype)
+        return (x - self.img_mean) / self.img_std
 
     def encode_latent(self, state: Tensor, actions: Tensor, action_is_pad: Tensor | None) -> tuple[Tensor, Tensor]:
         """CVAE posterior q(z | state, actions): (mu, logvar), each (B, latent_dim)."""
@@ -499,16 +505,66 @@ class ImpACT(nn.Module):
     # -- inference -------------------------------------------------------------------------------
 
     def prepare_for_inference(self) -> ImpACT:
-        """Eval mode, norms folded into convs, channels-last backbone. Irreversible: load a fresh
-        model to train again; a fused model refuses to be checkpointed."""
+        """The fast, eval-only form of this model (what `ImpACTPolicy` runs); returns self.
+
+        Eval mode; every BatchNorm / FrozenBatchNorm folded into the conv before it; the ImageNet
+        scaling ``1 / (255 * std)`` folded into the first conv, so images only need ``x - 255 * mean``
+        (zero padding stays exact: the centred image pads with zeros as the normalised one did);
+        channels-last backbone (oneDNN's native layout); gradients off. Outputs equal the eval
+        model's up to float rounding (tested to 1e-4). Irreversible: load a fresh model to train
+        again; a fused model refuses to be checkpointed.
+        """
         self.eval()
         if not self.fused:
             fuse_backbone(self.backbone)
+            conv1 = self.backbone.conv1
+            with torch.no_grad():
+                conv1.weight.mul_((1.0 / (255.0 * self.img_std)).view(1, 3, 1, 1).to(conv1.weight))
+            self.register_buffer("img_shift", (255.0 * self.img_mean).to(conv1.weight), persistent=False)
             self.backbone.to(memory_format=torch.channels_last)
             self.fused = True
         for p in self.parameters():
             p.requires_grad_(False)
         return self
+
+
+def count_flops(model: ImpACT, images: Tensor, state: Tensor) -> dict[str, int]:
+    """Floating-point operations (2 per multiply-add) of one forward pass on these inputs, by part.
+
+    ``backbone``: the ResNet's convolutions; ``transformer``: everything after it (input
+    projection, encoder, decoder, heads), of which ``attention`` is the query-key and
+    attention-value products; ``total``. Counted with forward hooks on every `nn.Conv2d`,
+    `nn.Linear` and `Attention` (bias adds, norms, activations and softmax are left out: well
+    under 1 % here). Runs the model once, without gradients, in its current train/eval mode.
+    """
+    counts = {"backbone": 0, "transformer": 0, "attention": 0}
+    backbone = {id(m) for m in model.backbone.modules()}
+
+    def hook(module: nn.Module, args: tuple[Tensor, ...], out: Tensor) -> None:
+        part = "backbone" if id(module) in backbone else "transformer"
+        if isinstance(module, nn.Conv2d):
+            kh, kw = module.kernel_size
+            counts[part] += 2 * out.numel() * (module.in_channels // module.groups) * kh * kw
+        elif isinstance(module, nn.Linear):
+            counts[part] += 2 * out.numel() * module.in_features
+        elif isinstance(module, Attention):
+            q, k, v = args[:3]
+            d = module.dim
+            counts[part] += 2 * d * (q.numel() + k.numel() + v.numel())  # packed input projections
+            core = 4 * q.shape[0] * q.shape[1] * k.shape[1] * d  # q k^T and attn v, all heads
+            counts[part] += core
+            counts["attention"] += core
+
+    handles = [
+        m.register_forward_hook(hook) for m in model.modules() if isinstance(m, (nn.Conv2d, nn.Linear, Attention))
+    ]
+    try:
+        with torch.no_grad():
+            model(images, state)
+    finally:
+        for h in handles:
+            h.remove()
+    return {**counts, "total": counts["backbone"] + counts["transformer"]}
 
 
 def act_loss(

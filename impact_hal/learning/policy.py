@@ -124,10 +124,20 @@ class ImpACTPolicy:
         s = np.asarray(state, dtype=np.float64)
         if s.shape != (cfg.state_dim,) or not np.all(np.isfinite(s)):
             raise ValueError(f"state: expected {cfg.state_dim} finite numbers, got shape {s.shape}")
-        img = images_to_tensor(images, cfg.camera_names, cfg.image_size)[None].to(self.device)
+        img = self._frames(images)[None].to(self.device)
         st = torch.from_numpy(self.normalizer.normalize(cfg.state_key, s).astype(np.float32))[None].to(self.device)
         chunk = self.model(img, st).actions[0].double().cpu().numpy()
         return self.normalizer.unnormalize(cfg.action_key, chunk)
+
+    def _frames(self, images: Mapping[str, np.ndarray]) -> torch.Tensor:
+        """(N_cam, 3, h, w) uint8 in camera order. Frames already at the config's size are stacked
+        once and returned as a channels-last view (the fused backbone's layout, so nothing else is
+        copied); others are resized exactly as in training (`images_to_tensor`)."""
+        cfg = self.config
+        frames = [images.get(name) for name in cfg.camera_names]
+        if all(isinstance(f, np.ndarray) and f.dtype == np.uint8 and f.shape == (*cfg.image_size, 3) for f in frames):
+            return torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2)  # type: ignore[arg-type]
+        return images_to_tensor(images, cfg.camera_names, cfg.image_size)  # resizes; raises on bad input
 
     def select_action(self, images: Mapping[str, np.ndarray], state: np.ndarray) -> np.ndarray:
         """The action (action_dim,) to execute now, original units: temporally ensembled when the
