@@ -9,6 +9,8 @@
   engine shares the core).
 - pin_all_terms_us: Pinocchio computeAllTerms for the Panda on this machine, median over
   varying states, in the same run (the reference the tick is compared with; ratio = p99 / it).
+- The timed run starts after `gc.collect(); gc.freeze()`, as the controller node's `LoopTuning`
+  does: setup objects are never traversed again by the collector during the loop.
 - rtf_wipe: simulated seconds per wall second of the backend's wipe scene at 1 kHz through
   ControlLoop (no rendering): move above the whiteboard, press the closed fingers 1 cm into it
   and wipe back and forth at up to 0.13 m/s.
@@ -155,6 +157,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         loop.run(n_ticks=WARMUP_TICKS)  # warm-up (also the first target), not timed
         loop.timer.reset()
         gc.collect()
+        gc.freeze()
         t_sim0 = robot.now()
         t0 = time.perf_counter()
         ticks = loop.run(n_ticks=n_ticks)
