@@ -260,10 +260,7 @@ class CartesianImpedanceController:
     def _set_target(self, xd: tuple[float, ...], qd: tuple[float, ...], vd: tuple[float, ...]) -> None:
         """The target the tick tracks (Python copies for the checks, the kernel's in `_c`)."""
         self._xd, self._qd, self._vd = xd, qd, vd
-        c = self._c
-        c[kern.C_XD : kern.C_XD + 3] = xd
-        c[kern.C_QD : kern.C_QD + 4] = qd
-        c[kern.C_VD : kern.C_VD + 6] = vd
+        self._c[kern.C_XD : kern.C_VD + 6] = xd + qd + vd  # contiguous in the layout: one conversion
 
     def _hold(self, why: Rejection) -> None:
         self._rejection = why
