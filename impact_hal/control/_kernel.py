@@ -352,6 +352,32 @@ def _chol_solve(a: np.ndarray, ao: int, lda: int, b: np.ndarray, bo: int, bs: in
         b[bo + i * bs] = s / a[ao + i * lda + i]
 
 
+# ---------------------------------------------------------------- errors
+
+
+@njit(**_JIT)
+def quat_error(
+    x1: float, y1: float, z1: float, w1: float, x2: float, y2: float, z2: float, w2: float
+) -> tuple[float, float, float]:
+    """log(R_d R_a^T) as a base-frame rotation vector, from the (x, y, z, w) quaternions q_d
+    (x1..w1) and q_a (x2..w2), via q_err = q_d * conj(q_a) (shortest arc)."""
+    x = x1 * w2 - w1 * x2 - y1 * z2 + z1 * y2
+    y = y1 * w2 - w1 * y2 + x1 * z2 - z1 * x2
+    z = z1 * w2 - w1 * z2 - x1 * y2 + y1 * x2
+    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
+    if w < 0.0:
+        x, y, z, w = -x, -y, -z, -w
+    sn = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0 / w
+    return k * x, k * y, k * z
+
+
+@njit(**_JIT)
+def _rotation_error(c: np.ndarray, st: np.ndarray, i0: int) -> tuple[float, float, float]:
+    """quat_error of the target's quaternion (in `c`) and the state's (at `st[i0 + 3:]`)."""
+    return quat_error(c[C_QD], c[C_QD + 1], c[C_QD + 2], c[C_QD + 3], st[i0 + 3], st[i0 + 4], st[i0 + 5], st[i0 + 6])
+
+
 # ---------------------------------------------------------------- the tick
 
 
@@ -374,19 +400,9 @@ def tick(
     i0 = 3 * n
     # pose error: position, and the rotation vector of q_d * conj(q_a) (shortest arc)
     pa0, pa1, pa2 = st[i0], st[i0 + 1], st[i0 + 2]
-    x2, y2, z2, w2 = st[i0 + 3], st[i0 + 4], st[i0 + 5], st[i0 + 6]
-    x1, y1, z1, w1 = c[C_QD], c[C_QD + 1], c[C_QD + 2], c[C_QD + 3]
-    x = x1 * w2 - w1 * x2 - y1 * z2 + z1 * y2
-    y = y1 * w2 - w1 * y2 + x1 * z2 - z1 * x2
-    z = z1 * w2 - w1 * z2 - x1 * y2 + y1 * x2
-    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
-    if w < 0.0:
-        x, y, z, w = -x, -y, -z, -w
-    sn = math.sqrt(x * x + y * y + z * z)
-    kq = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0 / w
     xd0, xd1, xd2 = c[C_XD], c[C_XD + 1], c[C_XD + 2]
     e0, e1, e2 = xd0 - pa0, xd1 - pa1, xd2 - pa2
-    e3, e4, e5 = kq * x, kq * y, kq * z
+    e3, e4, e5 = _rotation_error(c, st, i0)
     de0 = c[C_VD] - st[i0 + 7]
     de1 = c[C_VD + 1] - st[i0 + 8]
     de2 = c[C_VD + 2] - st[i0 + 9]
@@ -499,19 +515,9 @@ def errors(st: np.ndarray, force: np.ndarray, c: np.ndarray) -> float:
     which runs before `tick`); returns ||F_ext_trans||."""
     n = (st.shape[0] - 13) // 3
     i0 = 3 * n
-    x2, y2, z2, w2 = st[i0 + 3], st[i0 + 4], st[i0 + 5], st[i0 + 6]
-    x1, y1, z1, w1 = c[C_QD], c[C_QD + 1], c[C_QD + 2], c[C_QD + 3]
-    x = x1 * w2 - w1 * x2 - y1 * z2 + z1 * y2
-    y = y1 * w2 - w1 * y2 + x1 * z2 - z1 * x2
-    z = z1 * w2 - w1 * z2 - x1 * y2 + y1 * x2
-    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
-    if w < 0.0:
-        x, y, z, w = -x, -y, -z, -w
-    sn = math.sqrt(x * x + y * y + z * z)
-    kq = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0 / w
     for i in range(3):
         c[C_E + i] = c[C_XD + i] - st[i0 + i]
-    c[C_E + 3], c[C_E + 4], c[C_E + 5] = kq * x, kq * y, kq * z
+    c[C_E + 3], c[C_E + 4], c[C_E + 5] = _rotation_error(c, st, i0)
     for i in range(6):
         c[C_DE + i] = c[C_VD + i] - st[i0 + 7 + i]
     return math.sqrt(force[0] * force[0] + force[1] * force[1] + force[2] * force[2])

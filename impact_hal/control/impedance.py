@@ -70,21 +70,11 @@ class ControlDiagnostics:
 
 
 def orientation_error_quat(qd: tuple[float, ...] | list[float], qa: tuple[float, ...] | list[float]) -> list[float]:
-    """log(R_d R_a^T) as a base-frame rotation vector, from (x, y, z, w) quaternions, on floats.
-
-    The same map as `geometry.orientation_error`, via q_err = q_d * conj(q_a) (shortest arc).
-    """
-    x1, y1, z1, w1 = qd
-    x2, y2, z2, w2 = qa
-    x = x1 * w2 - w1 * x2 - y1 * z2 + z1 * y2
-    y = y1 * w2 - w1 * y2 + x1 * z2 - z1 * x2
-    z = z1 * w2 - w1 * z2 - x1 * y2 + y1 * x2
-    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
-    if w < 0.0:
-        x, y, z, w = -x, -y, -z, -w
-    s = math.sqrt(x * x + y * y + z * z)
-    k = 2.0 * math.atan2(s, w) / s if s > 1e-12 else 2.0 / w
-    return [k * x, k * y, k * z]
+    """log(R_d R_a^T) as a base-frame rotation vector, from (x, y, z, w) quaternions: the
+    compiled tick's map (`_kernel.quat_error`), the same as `geometry.orientation_error`."""
+    x1, y1, z1, w1 = (float(v) for v in qd)
+    x2, y2, z2, w2 = (float(v) for v in qa)
+    return list(kern.quat_error(x1, y1, z1, w1, x2, y2, z2, w2))
 
 
 _ZERO6 = (0.0,) * 6
