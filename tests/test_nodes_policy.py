@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+import os
 import time
 from pathlib import Path
 
@@ -141,3 +142,13 @@ def test_lockstep_answers_every_period(tmp_path: Path, checkpoint: Path) -> None
     learned = [t.k_st for t in targets if t.k_st != K_MIN]  # the first answers hold at k_min until frames come
     assert learned and all(K_MIN <= k <= K_MAX for k in learned)  # type: ignore[operator]
     assert K_MIN <= summary["k_st_min"] <= summary["k_st_max"] <= K_MAX
+
+
+def test_intra_op_threads_leave_a_core_for_the_controller():
+    from impact_hal.nodes.policy import intra_op_threads
+
+    assert intra_op_threads(3, cores=2) == 3  # an explicit request wins
+    assert intra_op_threads(0, cores=8) == 7
+    assert intra_op_threads(0, cores=2) == 1
+    assert intra_op_threads(0, cores=1) == 1  # never zero
+    assert 1 <= intra_op_threads(0) < max(2, os.cpu_count() or 2)

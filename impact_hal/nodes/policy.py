@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 import time
@@ -189,6 +190,21 @@ class PolicyNode(Node):
 # ---------------------------------------------------------------------------- command line
 
 
+def intra_op_threads(requested: int, cores: int | None = None) -> int:
+    """Threads for the model's CPU kernels: `requested` if > 0, else the cores this process may
+    use but one, and at least one. Inference on every core starves the controller process
+    beside it, and OpenMP's spinning threads collapse under contention (measured on 2 cores
+    under load: `cpu_fast` 1013 ms per query with 2 threads, 39 ms with 1)."""
+    if requested > 0:
+        return requested
+    if cores is None:
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except AttributeError:  # not on Linux
+            cores = os.cpu_count() or 1
+    return max(1, cores - 1)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m impact_hal.nodes.policy", description=__doc__.split("\n\n")[0])
     add_common_arguments(p, name="policy")
@@ -200,7 +216,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="the controller runs lockstep: answer every step (hold the start pose until the cameras speak)",
     )
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
-    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="torch intra-op threads (0: the usable cores but one, left for the controller's 1 kHz loop)",
+    )
     return p
 
 
@@ -222,8 +243,7 @@ def main(argv: list[str] | None = None) -> int:
 
         from impact_hal.learning.policy import ImpACTPolicy
 
-        if args.threads > 0:
-            torch.set_num_threads(args.threads)
+        torch.set_num_threads(intra_op_threads(args.threads))
         policy = ImpACTPolicy.load(args.checkpoint, device=args.device, k_min=ctrl.k_min, k_max=ctrl.k_max)
         log.info(
             "%s: %s on %s, cameras %s, k_st in [%.0f, %.0f] N/m, %.0f Hz%s",
