@@ -18,6 +18,9 @@ limiter: the Python classes (`SelfTuningStiffness.update`, `EnergyTank.guard`,
 
 No fastmath (NaN must propagate to the non-finite checks) and error_model="numpy" (a division by
 zero gives inf/NaN, which the torque check then catches, instead of raising in the 1 kHz loop).
+The GIL is kept (no nogil): a call takes ~2 us, and releasing the GIL for it would let another
+thread of the process (camera renders, publishing) take it, so the tick would wait up to a
+whole switch interval to get it back.
 """
 
 from __future__ import annotations
@@ -108,7 +111,7 @@ F_RATE = 2
 F_SATURATED = 4
 F_NONFINITE = 8
 
-_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+_JIT = {"cache": True, "error_model": "numpy"}
 
 
 # ---------------------------------------------------------------- stiffness laws
