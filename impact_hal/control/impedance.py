@@ -167,6 +167,7 @@ class CartesianImpedanceController:
         c[kern.C_TAUMAX : kern.C_TAUMAX + n] = tau_max
         self._tau = c[kern.C_TAU : kern.C_TAU + n]  # the command: a view, overwritten every tick
         self._dt = math.nan
+        self._law_skipped = False  # mirrors c[C_SKIPLAW], so the tick need not read it back
         self._nblk = 3 * n + 13
         self._stage = np.zeros(self._nblk)  # the state block of an ArmState not built by a backend
         self._stage_ro = self._stage.view()
@@ -355,8 +356,9 @@ class CartesianImpedanceController:
             buf[kern.C_DT] = self._dt = dt
         if law.kernel_kind == kern.LAW_EXTERNAL:
             self._python_law_step(law, blk, force, dt)
-        elif buf[kern.C_SKIPLAW]:
+        elif self._law_skipped:  # the last tick ran a Python law: the compiled step runs again
             buf[kern.C_SKIPLAW] = 0.0
+            self._law_skipped = False
         flags = self._tick(blk, self._m, self._nle, jac, force, buf, law.s)
         if flags:
             count_torque_flags(c, flags)
@@ -387,6 +389,7 @@ class CartesianImpedanceController:
         assert self._xd is not None
         law.update(self._xd, e, de, f_norm, dt)
         buf[kern.C_SKIPLAW] = 1.0
+        self._law_skipped = True
 
     # ------------------------------------------------------------ diagnostics
 
