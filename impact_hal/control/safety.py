@@ -37,7 +37,6 @@ __all__ = [
     "clip_error",
 ]
 
-_INF = math.inf
 QUAT_TOL = 1e-3  # |norm - 1| accepted on raw quaternions (renormalised); beyond: rejected
 
 
