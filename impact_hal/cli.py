@@ -185,6 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
     from impact_hal.eval.cli import add_eval_parser  # light: the command imports lazily
 
     add_eval_parser(sub)
+    from impact_hal.reproduce.cli import add_reproduce_parser  # light: the command imports lazily
+
+    add_reproduce_parser(sub)
 
     p = sub.add_parser("demo", help="run the main demo", description=cmd_demo.__doc__)
     p.add_argument("--config", default=str(REPO_ROOT / "configs" / "mujoco_wipe.toml"), help="TOML config")

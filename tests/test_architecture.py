@@ -67,7 +67,11 @@ LAYERS: tuple[Mapping[str, tuple[str, ...]], ...] = (
         # The conformance suite and the fakes of real devices (which fake the FCI drivers).
         "testing": ("impact_hal.testing",),
     },
-    {"nodes": ("impact_hal.nodes",)},
+    {
+        "nodes": ("impact_hal.nodes",),
+        # The paper's experiment end to end (record, train, evaluate, report) over the library.
+        "reproduce": ("impact_hal.reproduce",),
+    },
     {"cli": ("impact_hal.cli",)},
 )
 
