@@ -144,6 +144,42 @@ class SafetyConfig:
     workspace_max: tuple[float, float, float] = (0.85, 0.6, 0.9)
     error_clip: str = "norm"  # "norm": clip |e| (keeps direction) | "axis": clip per axis (SERL)
     target_timeout: float = 0.0  # s of backend time; 0 = off; an older target -> hold at k_min
+    # The envelope of docs/safety.md (issue 15). Feed-forward twist of a target, by norm: above
+    # twist_clip_* it is scaled down to it (counted), above max_twist_* the target is rejected.
+    # Our own sources: the scripted operator's min-jerk moves peak at 1.875 x its average speed,
+    # at most 0.45 m/s and 1.9 rad/s (measured: 0.44 m/s wipe, 1.16 rad/s plug); the policy
+    # sends none. A sustained twist v on a still pose offsets the TCP by 2 zeta v / sqrt(k)
+    # (10 cm per m/s at k_min), so a clip that keeps it within 1 cm (0.1 m/s) would cut
+    # legitimate targets: the clip is the hard limit by default, i.e. reject (docs/safety.md).
+    max_twist_linear: float = 0.9  # m/s, twice the operator's peak; beyond: Rejection.TWIST
+    max_twist_angular: float = 2.5  # rad/s, libfranka's Cartesian rotational limit; beyond: Rejection.TWIST
+    twist_clip_linear: float = 0.9  # m/s (<= max_twist_linear); beyond: scaled down to it
+    twist_clip_angular: float = 2.5  # rad/s (<= max_twist_angular)
+    # Full 6x6 K of a target (learned law): eigenvalues of the translational block above
+    # ControllerConfig.k_max and of the rotational block above this are clamped (counted).
+    # Nm/rad: the upper bound of franka_ros' cartesian impedance example (compliance_param.cfg, 0-30),
+    # also the paper's k_rot; translational: k_max (1000 N/m, the paper's; franka_ros allows up to 4000)
+    max_rotational_stiffness: float = 30.0
+    symmetry_tolerance: float = 1e-6  # relative (to max |K|): a less symmetric K is rejected
+    # Speed reflexes (libfranka include/franka/rate_limiting.h: Cartesian 1.7 m/s, 2.5 rad/s;
+    # joints 2.175 rad/s (1-4), 2.61 rad/s (5-7), the RobotSpec.dq_max of the Panda model).
+    # Above any of them the controller holds at k_min where the reflex fired; 0 = that check off.
+    # The angular one is off by default: libfranka's 2.5 rad/s bounds Cartesian motion-generator
+    # commands, and one wrist joint at its own limit (2.61 rad/s) already turns the TCP faster,
+    # so it would fire on motions the joint limits allow; the joint reflex bounds rotation.
+    max_tcp_speed: float = 1.7  # m/s
+    max_tcp_angular_speed: float = 0.0  # rad/s; 0 = off (see above)
+    max_joint_speed_scale: float = 1.0  # x RobotSpec.dq_max per joint
+    # s; the speeds are low-passed (first order) before the comparison, so a one-sample spike
+    # (noise of a differentiated encoder signal) is no reflex; a real runaway took 50 ms from
+    # 0.5 to 1.5 m/s (wipe, seed 22), so 10 ms delays the reflex by about that much
+    reflex_filter_time: float = 0.01
+    # A reflex hold brakes: the C(q, dq) dq feed-forward (which, compensated, feeds the arm energy
+    # ~ dq^3 at runaway speeds) is dropped and every joint gets the damping D_i = scale x
+    # tau_max_i / dq_max_i (the damping that spends the joint's whole torque at its speed limit)
+    reflex_brake_scale: float = 1.0
+    reflex_rest_fraction: float = 0.1  # a reflex hold may end once all speeds stay below this fraction ...
+    reflex_rest_time: float = 0.2  # s ... of their limits for this long (then the resume rule, docs/safety.md)
 
     def __post_init__(self) -> None:
         for name in (
@@ -152,9 +188,31 @@ class SafetyConfig:
             "max_orientation_error",
             "max_target_jump",
             "max_target_rotation_jump",
+            "max_twist_linear",
+            "max_twist_angular",
+            "twist_clip_linear",
+            "twist_clip_angular",
+            "max_rotational_stiffness",
+            "symmetry_tolerance",
         ):
-            if getattr(self, name) <= 0.0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 < value < float("inf")):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if self.twist_clip_linear > self.max_twist_linear or self.twist_clip_angular > self.max_twist_angular:
+            raise ValueError("twist_clip_linear/angular must not exceed max_twist_linear/angular")
+        for name in (
+            "max_tcp_speed",
+            "max_tcp_angular_speed",
+            "max_joint_speed_scale",
+            "reflex_rest_time",
+            "reflex_filter_time",
+            "reflex_brake_scale",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 <= value < float("inf")):
+                raise ValueError(f"{name} must be a finite number >= 0 (0: off), got {value!r}")
+        if not 0.0 < self.reflex_rest_fraction <= 1.0:
+            raise ValueError(f"reflex_rest_fraction must be in (0, 1], got {self.reflex_rest_fraction!r}")
         if self.error_clip not in ("norm", "axis"):
             raise ValueError(f"error_clip must be 'norm' or 'axis', got {self.error_clip!r}")
         if self.target_timeout < 0.0:

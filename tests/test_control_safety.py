@@ -342,8 +342,8 @@ def _rotated(q: list[float], axis: int, angle: float) -> list[float]:
 
 def test_rejection_reasons_are_distinct():
     """An alias (two names, one value) would make a rejection indistinguishable from NONE."""
-    assert len(Rejection) == len(Rejection.__members__) == 7
-    assert len({int(r) for r in Rejection}) == 7 and int(Rejection.NONE) == 0
+    assert len(Rejection) == len(Rejection.__members__) == 11
+    assert len({int(r) for r in Rejection}) == 11 and int(Rejection.NONE) == 0
     assert all(r is not Rejection.NONE for r in Rejection if r.name != "NONE")
 
 

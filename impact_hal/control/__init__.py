@@ -1,4 +1,4 @@
-"""Control: Cartesian impedance (paper eqs. 1-3), stiffness laws (Algorithm 1), safety, the 1 kHz loop.
+"""Control: Cartesian impedance (paper eqs. 1-3), stiffness laws (Algorithm 1), safety (docs/safety.md), the 1 kHz loop.
 
 Pure computation: no I/O, no backend imports. `build_controller` wires the pieces from a config.
 """
@@ -9,7 +9,16 @@ from impact_hal.config import ControllerConfig, SafetyConfig
 from impact_hal.control.impedance import CartesianImpedanceController, ControlDiagnostics
 from impact_hal.control.loop import ControlLoop, TickTimer
 from impact_hal.control.passivity import EnergyTank
-from impact_hal.control.safety import Rejection, SafetyCounters, TargetGuard, TorqueLimiter, clip_error
+from impact_hal.control.safety import (
+    Rejection,
+    SafetyCounters,
+    TargetGuard,
+    TorqueLimiter,
+    check_stiffness,
+    clamp_stiffness,
+    clip_error,
+    clip_twist,
+)
 from impact_hal.control.stiffness import (
     STIFFNESS_LAWS,
     FixedStiffness,
@@ -37,7 +46,10 @@ __all__ = [
     "TickTimer",
     "TorqueLimiter",
     "build_controller",
+    "check_stiffness",
+    "clamp_stiffness",
     "clip_error",
+    "clip_twist",
     "make_stiffness",
 ]
 

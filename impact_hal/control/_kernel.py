@@ -8,8 +8,9 @@ constants below:
   parameters, the passivity tank, the opt-in variants' settings and memory (docs/stiffness.md)
   and the 6x12 [K_c | D_c] of non-modal laws;
 - `c`, the controller's buffer (`CartesianImpedanceController._c`): gains and limits, the current
-  target, the last tick's outputs (e, de, F_c, lambda, tau), the torque limiter's memory and a
-  workspace for the two Cholesky factorisations.
+  target, the last tick's outputs (e, de, F_c, lambda, tau), the torque limiter's memory, the
+  speed reflexes' limits, filters and brake (docs/safety.md) and a workspace for the two
+  Cholesky factorisations.
 
 Why compiled: the same math as a chain of numpy calls or Python float arithmetic costs 30-50 us
 per tick (each call ~1 us at this size); compiled it is ~1 us, so a tick is dominated by
@@ -100,6 +101,13 @@ C_MU = 6  # singular damping of Lambda
 C_DT = 7
 C_XERR = 8  # out: ||X_err|| before clipping
 C_SKIPLAW = 9  # 1.0: the law was updated in Python this tick (LAW_EXTERNAL)
+C_REFLEX = 10  # 1.0: the speed reflex checks run (F_SPEED, F_JSPEED)
+C_IVMAX = 11  # 1 / the TCP speed limit (s/m); 0: that check off
+C_IWMAX = 12  # 1 / the TCP angular speed limit (s/rad); 0: off
+C_SPEED = 13  # out: the TCP's speed / limit ratio (the larger of linear and angular), low-passed
+C_JSPEED = 14  # out: the largest joint speed / limit ratio, low-passed
+C_RTAU = 15  # the reflexes' low-pass time constant (s); 0: the raw ratios
+C_BRAKE = 56  # 1.0 during a reflex hold: no C(q, dq) dq feed-forward, joint damping -D_brake dq instead
 C_XD = 16  # 3: desired position
 C_QD = 19  # 4: desired quaternion x y z w (unit)
 C_VD = 23  # 6: desired twist (C_XD, C_QD, C_VD contiguous: the controller writes them at once)
@@ -115,13 +123,17 @@ C_TAU0 = C_TAU + NMAX  # null-space posture torque
 C_WL = C_TAU0 + NMAX  # workspace: Cholesky factor of M (NMAX x NMAX)
 C_WX = C_WL + NMAX * NMAX  # workspace: X = M^-1 J^T (NMAX x 6)
 C_WA = C_WX + NMAX * 6  # workspace: A = J M^-1 J^T + mu I (6 x 6) and its factor
-C_SIZE = C_WA + 36
+C_IQDMAX = C_WA + 36  # 1 / the joint speed limits (s/rad); 0: that joint's check off
+C_DBRAKE = C_IQDMAX + NMAX  # the joint damping of a reflex hold (Nms/rad)
+C_SIZE = C_DBRAKE + NMAX
 
 # tick() flags
 F_CLIPPED = 1
 F_RATE = 2
 F_SATURATED = 4
 F_NONFINITE = 8
+F_SPEED = 16  # the TCP speed (linear or angular) is above its limit
+F_JSPEED = 32  # a joint speed is above its limit
 
 _JIT = {"cache": True, "error_model": "numpy"}
 
@@ -155,6 +167,8 @@ def basis_update(ls: np.ndarray, p0: float, p1: float, p2: float) -> None:
 @njit(**_JIT)
 def _track_direction(ls: np.ndarray, x0: float, x1: float, x2: float) -> None:
     """Algorithm 1's P = X_d(t) - X_d(t-1) and its basis; keeps the last direction when |P| ~ 0."""
+    if not math.isfinite(x0 + x1 + x2):  # a non-finite X_d never becomes X_d(t-1) nor the basis
+        return
     had = ls[L_HAS_XDP] != 0.0
     px, py, pz = x0 - ls[L_XDP], x1 - ls[L_XDP + 1], x2 - ls[L_XDP + 2]
     ls[L_XDP], ls[L_XDP + 1], ls[L_XDP + 2] = x0, x1, x2
@@ -176,6 +190,8 @@ def _track_direction_variant(
     F_ext = (f0, f1, f2). The direction still changes only on ticks where the target moved
     (|P| > min_step), and only to a candidate longer than min_step; else the last one is kept.
     A separate function, so the paper's path stays as short as it was."""
+    if not math.isfinite(x0 + x1 + x2):  # a non-finite X_d never becomes X_d(t-1) nor the basis
+        return
     had = ls[L_HAS_XDP] != 0.0
     px, py, pz = x0 - ls[L_XDP], x1 - ls[L_XDP + 1], x2 - ls[L_XDP + 2]
     ls[L_XDP], ls[L_XDP + 1], ls[L_XDP + 2] = x0, x1, x2
@@ -317,12 +333,16 @@ def law_step(
         ls[L_FDOT] = f_dot
         ls[L_XERR] = x_err
         k = ls[L_KST]
-        if x_err > ls[L_XTH]:  # increase stiffness
+        if not math.isfinite(x_err + f_dot + dt):  # explicit: k_st never depends on a NaN/inf input
+            pass
+        elif x_err > ls[L_XTH]:  # increase stiffness
             k = min(ls[L_KMAX], k + ls[L_ALPHA] * x_err * dt)
         elif f_dot > ls[L_FTH]:  # decrease stiffness
             k = max(ls[L_KMIN], k - ls[L_ALPHA] * 1e-2 * f_dot * dt)
     else:
         k = ls[L_KCMD]
+        if not (ls[L_KMIN] <= k <= ls[L_KMAX]):  # explicit: a NaN or out-of-range command is never applied
+            return
         if k == ls[L_KST] and not tank:
             return
     if tank:
@@ -463,6 +483,11 @@ def tick(
         F_c = K_c e + D_c de, tau_0 = K_null (q_home - q) - D_null dq,
         lambda = -(J M^-1 J^T + mu I)^-1 J M^-1 tau_0,
         tau = J^T (F_c + lambda) + tau_0 + C dq, then rate limit and saturation.
+
+    With C_REFLEX set, the measured TCP speed (linear, angular) and joint speeds are divided by
+    their limits, low-passed (C_RTAU) into C_SPEED / C_JSPEED, and F_SPEED / F_JSPEED report a
+    ratio above 1 (the controller then holds). With C_BRAKE set (a reflex hold), C dq is left
+    out and -D_brake dq added instead.
     """
     n = (st.shape[0] - 13) // 3
     i0 = 3 * n
@@ -510,6 +535,28 @@ def tick(
                 flags |= F_CLIPPED
         e0, e1, e2, e3, e4, e5 = c[C_E], c[C_E + 1], c[C_E + 2], c[C_E + 3], c[C_E + 4], c[C_E + 5]
     c[C_DE], c[C_DE + 1], c[C_DE + 2], c[C_DE + 3], c[C_DE + 4], c[C_DE + 5] = de0, de1, de2, de3, de4, de5
+    if c[C_REFLEX] != 0.0:  # speed reflexes: the measured TCP twist and joint speeds against their limits
+        v0, v1, v2 = st[i0 + 7], st[i0 + 8], st[i0 + 9]
+        w0, w1, w2 = st[i0 + 10], st[i0 + 11], st[i0 + 12]
+        r = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2) * c[C_IVMAX]
+        rw = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2) * c[C_IWMAX]
+        if rw > r:
+            r = rw
+        rj = 0.0
+        for i in range(n):
+            a = abs(st[n + i]) * c[C_IQDMAX + i]
+            if a > rj:
+                rj = a
+        a = dt / (dt + c[C_RTAU])  # first-order low-pass: a one-sample spike is not a runaway
+        r = c[C_SPEED] + a * (r - c[C_SPEED])
+        rj = c[C_JSPEED] + a * (rj - c[C_JSPEED])
+        if math.isfinite(r + rj):  # a NaN state never poisons the filters (its torque is caught below)
+            c[C_SPEED] = r
+            c[C_JSPEED] = rj
+        if r > 1.0:
+            flags |= F_SPEED
+        if rj > 1.0:
+            flags |= F_JSPEED
 
     # F_c = K_c e + D_c de
     if ls[L_MODAL] != 0.0:
@@ -568,9 +615,10 @@ def tick(
     _chol_solve(c, C_WA, 6, c, C_LAM, 1, 6)
     for r in range(6):
         c[C_LAM + r] = -c[C_LAM + r]
-    # tau = J^T (F_c + lambda) + tau_0 + C dq
+    # tau = J^T (F_c + lambda) + tau_0 + C dq; braking (reflex hold): - D_brake dq in place of C dq
+    brake = c[C_BRAKE] != 0.0
     for i in range(n):
-        s = c[C_TAU0 + i] + nle[i]
+        s = c[C_TAU0 + i] - c[C_DBRAKE + i] * st[n + i] if brake else c[C_TAU0 + i] + nle[i]
         for r in range(6):
             s += jac[r, i] * (c[C_F + r] + c[C_LAM + r])
         c[C_TAU + i] = s

@@ -35,7 +35,17 @@ import numpy as np
 from impact_hal import geometry
 from impact_hal.config import ControllerConfig, SafetyConfig
 from impact_hal.control import _kernel as kern
-from impact_hal.control.safety import Counters, Rejection, SafetyCounters, TargetGuard, clip_error, count_torque_flags
+from impact_hal.control.safety import (
+    Counters,
+    Rejection,
+    SafetyCounters,
+    TargetGuard,
+    check_stiffness,
+    clamp_stiffness,
+    clip_error,
+    clip_twist,
+    count_torque_flags,
+)
 from impact_hal.control.stiffness import FixedStiffness, StiffnessLaw
 from impact_hal.model import RobotModel
 from impact_hal.types import ArmState, ImpedanceTarget, RobotSpec, Wrench
@@ -50,7 +60,10 @@ class ControlDiagnostics:
     `stiffness`/`damping` are K_c and D_c (6x6), `basis` U (3x3, columns p, u2, u3), `error`
     the (clipped) pose error e that drives F_c, `wrench` F_c = K_c e + D_c de (base frame),
     `torque` the command sent. `holding` is True while the controller holds the last safe
-    target at k_min; `rejection` says why the last rejected target was refused.
+    target at k_min (or, after a speed reflex, the pose where it fired); `rejection` says why the
+    last rejected target was refused or the last hold began; `waiting_for` says what ends the
+    hold (docs/safety.md). `ignored_fields`: the last accepted target carried a k_st or a full K
+    that the active law does not read.
     """
 
     stamp: float
@@ -67,6 +80,8 @@ class ControlDiagnostics:
     rejection: str
     counters: SafetyCounters
     tank_energy: float | None = None
+    ignored_fields: bool = False  # the last accepted target carried k_st or K that the active law ignores
+    waiting_for: str = ""  # while holding: what ends the hold, in one sentence; "" while tracking
 
 
 def orientation_error_quat(qd: tuple[float, ...] | list[float], qa: tuple[float, ...] | list[float]) -> list[float]:
@@ -79,6 +94,7 @@ def orientation_error_quat(qd: tuple[float, ...] | list[float], qa: tuple[float,
 
 _ZERO6 = (0.0,) * 6
 _OK = Rejection.NONE
+_REFLEX_FLAGS = kern.F_SPEED | kern.F_JSPEED
 
 
 def _floats(value: Any, n: int) -> list[float]:
@@ -103,7 +119,12 @@ class CartesianImpedanceController:
     checked number by number); None holds the pose of the first tick. A new target object is
     checked once, when it first arrives; a rejected one makes the controller hold the last safe
     target at k_min (a `FixedStiffness` diag(k_min x3, k_rot x3)) until a target passes again,
-    after which the stiffness law starts over from its initial state.
+    after which the stiffness law starts over from its initial state. A speed reflex (the TCP or
+    a joint faster than its limit, checked inside the compiled tick) holds at k_min where it
+    fired, with no feed-forward twist, braking (joint damping in place of the C dq feed-forward)
+    until a target ends it; it latches until every speed has stayed below
+    `reflex_rest_fraction` of its limit for `reflex_rest_time`, and only a target that arrives
+    after that may end it. The envelope: docs/safety.md.
     """
 
     def __init__(
@@ -143,6 +164,11 @@ class CartesianImpedanceController:
         self._max_pos_err = safety.max_position_error
         self._max_rot_err = safety.max_orientation_error
         self._guard = TargetGuard(safety)
+        self._twist_clip = (float(safety.twist_clip_linear), float(safety.twist_clip_angular))
+        self._k_bounds = (float(config.k_max), float(safety.max_rotational_stiffness))
+        self._sym_tol = float(safety.symmetry_tolerance)
+        self._rest_fraction = float(safety.reflex_rest_fraction)
+        self._rest_time = float(safety.reflex_rest_time)
         self._counters = Counters()
         self._k_null = float(config.nullspace_stiffness)
         self._d_null = 2.0 * math.sqrt(self._k_null)
@@ -167,6 +193,14 @@ class CartesianImpedanceController:
         c[kern.C_MU] = self.singular_damping
         c[kern.C_QHOME : kern.C_QHOME + n] = spec.q_home
         c[kern.C_TAUMAX : kern.C_TAUMAX + n] = tau_max
+        qd_max = np.asarray(spec.dq_max, dtype=np.float64) * safety.max_joint_speed_scale
+        c[kern.C_IVMAX] = 1.0 / safety.max_tcp_speed if safety.max_tcp_speed > 0.0 else 0.0
+        c[kern.C_IWMAX] = 1.0 / safety.max_tcp_angular_speed if safety.max_tcp_angular_speed > 0.0 else 0.0
+        if safety.max_joint_speed_scale > 0.0:
+            c[kern.C_IQDMAX : kern.C_IQDMAX + n] = 1.0 / qd_max
+        c[kern.C_RTAU] = safety.reflex_filter_time
+        c[kern.C_DBRAKE : kern.C_DBRAKE + n] = safety.reflex_brake_scale * tau_max / np.asarray(spec.dq_max)
+        c[kern.C_REFLEX] = 1.0 if c[kern.C_IVMAX] or c[kern.C_IWMAX] or safety.max_joint_speed_scale > 0.0 else 0.0
         self._tau = c[kern.C_TAU : kern.C_TAU + n]  # the command: a view, overwritten every tick
         self._dt = math.nan
         self._law_skipped = False  # mirrors c[C_SKIPLAW], so the tick need not read it back
@@ -218,7 +252,11 @@ class CartesianImpedanceController:
         self._idle = True  # no target accepted yet
         self._tstamp = 0.0  # stamp of the accepted target (for target_timeout)
         self._rejection = Rejection.NONE
+        self._reflex = False  # a speed reflex hold is latched (no target may end it yet)
+        self._rest = 0.0  # s the speeds have stayed below the rest fraction during a reflex hold
+        self._ignored = False  # the last accepted target carried a field the active law ignores
         c = self._c
+        c[kern.C_SPEED] = c[kern.C_JSPEED] = c[kern.C_BRAKE] = 0.0
         for i in (kern.C_XD, kern.C_QD, kern.C_VD, kern.C_E, kern.C_DE, kern.C_F, kern.C_LAM):
             c[i : i + 6] = 0.0
         c[kern.C_QD + 3] = 1.0
@@ -228,8 +266,33 @@ class CartesianImpedanceController:
 
     @property
     def holding(self) -> bool:
-        """True while a rejected (or stale) target makes the controller hold at k_min."""
+        """True while a rejected (or stale) target or a speed reflex makes the controller hold at k_min."""
         return self._holding
+
+    @property
+    def reflex_latched(self) -> bool:
+        """True while a speed reflex hold cannot end yet (the speeds have not rested long enough)."""
+        return self._reflex
+
+    @property
+    def waiting_for(self) -> str:
+        """While holding: one sentence saying what ends the hold; "" while tracking."""
+        if not self._holding or self._xd is None:
+            return ""
+        x, y, z = self._xd
+        g = self._guard
+        text = (
+            f"a new target within {g.max_jump:.3f} m and {g.max_rot_jump:.2f} rad of the held pose "
+            f"({x:.3f}, {y:.3f}, {z:.3f}), inside the workspace, with a twist of at most "
+            f"{g.max_twist_linear:.2f} m/s and {g.max_twist_angular:.2f} rad/s"
+        )
+        if self._reflex:
+            ratio = float(max(self._c[kern.C_SPEED], self._c[kern.C_JSPEED]))
+            text = (
+                f"all speeds below {self._rest_fraction:.0%} of their limits for {self._rest_time:.2f} s "
+                f"(now {ratio:.2f} of a limit, {self._rest:.2f} s so far), then {text}"
+            )
+        return text
 
     @property
     def k_st(self) -> float:
@@ -302,11 +365,14 @@ class CartesianImpedanceController:
             return
         ref_p = self._xd if self._xd is not None else pa
         ref_q = self._qd if self._xd is not None else qa
+        if self._reflex:  # a latched speed reflex: no target ends it, not even one that arrived during it
+            return
         why = self._guard.check(pos, quat, twist, ref_p, ref_q, k_st, stiff_l)
-        if why is _OK and stiff is not None:
-            k = np.asarray(stiff, dtype=np.float64).reshape(6, 6)
-            if not np.allclose(k, k.T) or float(np.linalg.eigvalsh(k).min()) < -1e-9 * max(1.0, np.abs(k).max()):
-                why = Rejection.INVALID
+        k_full = None
+        if why is _OK and stiff_l is not None:
+            k_full = np.array(stiff_l).reshape(6, 6)
+            if not check_stiffness(k_full, self._sym_tol):
+                why = Rejection.STIFFNESS
         if why is not _OK:
             if why is Rejection.NONFINITE:
                 c.target_nonfinite += 1
@@ -314,6 +380,10 @@ class CartesianImpedanceController:
                 c.target_jump += 1
             elif why is Rejection.WORKSPACE:
                 c.target_workspace += 1
+            elif why is Rejection.TWIST:
+                c.target_twist += 1
+            elif why is Rejection.STIFFNESS:
+                c.target_stiffness += 1
             else:
                 c.target_invalid += 1
             if self._xd is None:  # nothing accepted yet: hold where the arm is
@@ -329,13 +399,25 @@ class CartesianImpedanceController:
         qx, qy, qz, qw = quat
         qn = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
         xd_prev = self._xd if self._xd is not None else tuple(pa)  # before any target: where the arm is
+        twist = list(twist)
+        if clip_twist(twist, *self._twist_clip):
+            c.twist_clipped += 1
+        law = self.law
+        self._ignored = (k_st is not None and not law.uses_k_st) or (k_full is not None and not law.uses_stiffness)
+        if self._ignored:
+            c.ignored_fields += 1
+        if k_full is not None and law.uses_stiffness:
+            k_full, clamped = clamp_stiffness(k_full, *self._k_bounds)
+            if clamped:
+                c.stiffness_clamped += 1
         self._set_target(tuple(pos), (qx / qn, qy / qn, qz / qn, qw / qn), tuple(twist))
         if self._holding or self._idle:
-            self.law.restart(xd_prev)  # from the law's initial state (k_min), after a hold or at start
+            law.restart(xd_prev)  # from the law's initial state (k_min), after a hold or at start
         self._holding = False
         self._idle = False
-        self._active = self.law
-        self.law.on_target(self._xd, k_st, None if stiff is None else np.asarray(stiff, dtype=np.float64))
+        self._c[kern.C_BRAKE] = 0.0
+        self._active = law
+        law.on_target(self._xd, k_st, k_full)
 
     # ---------------------------------------------------------------- hot path
 
@@ -377,8 +459,42 @@ class CartesianImpedanceController:
             count_torque_flags(c, flags)
             if flags & kern.F_NONFINITE and not self._holding:
                 self._hold(Rejection.NONFINITE_TORQUE)
+            if flags & _REFLEX_FLAGS and not self._reflex:
+                self._fire_reflex(state, flags)
+        if self._reflex:
+            self._reflex_rest(dt)
         self._stamp = state.stamp
         return self._tau
+
+    def _fire_reflex(self, state: ArmState, flags: int) -> None:
+        """A speed above its limit: hold at k_min, no feed-forward twist, at the pose where it
+        fired (not the last target: that may be where the runaway pulls, e.g. pressed 10 cm
+        into a surface; at the current pose the hold's spring injects no energy and its damping
+        takes the motion out), latched until the speeds rest (`_reflex_rest`)."""
+        c = self._counters
+        if flags & kern.F_SPEED:
+            c.speed_reflex += 1
+            why = Rejection.SPEED
+        else:
+            c.joint_speed_reflex += 1
+            why = Rejection.JOINT_SPEED
+        pose = state.tcp_pose
+        qx, qy, qz, qw = pose.quaternion.tolist()
+        qn = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        self._set_target(tuple(pose.position.tolist()), (qx / qn, qy / qn, qz / qn, qw / qn), _ZERO6)
+        self._hold(why)
+        self._reflex = True
+        self._rest = 0.0
+        self._c[kern.C_BRAKE] = 1.0
+
+    def _reflex_rest(self, dt: float) -> None:
+        """Unlatch the reflex once every speed has stayed below the rest fraction for the rest time."""
+        if max(self._c[kern.C_SPEED], self._c[kern.C_JSPEED]) < self._rest_fraction:
+            self._rest += dt
+            if self._rest >= self._rest_time:
+                self._reflex = False  # the brake stays on until a target ends the hold
+        else:
+            self._rest = 0.0
 
     def _staged(self, state: ArmState) -> np.ndarray:
         """The state block of an ArmState whose arrays are not views of one engine block."""
@@ -438,6 +554,8 @@ class CartesianImpedanceController:
             rejection=self._rejection.name,
             counters=self._counters.snapshot(),
             tank_energy=None if tank is None else float(tank.energy),
+            ignored_fields=self._ignored,
+            waiting_for=self.waiting_for,
         )
 
     def reference_torque(self, state: ArmState, f_ext: Wrench | None = None) -> np.ndarray:

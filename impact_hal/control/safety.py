@@ -3,8 +3,15 @@
 - `TargetGuard`: a target with NaN/inf anywhere (checked on the raw numbers, since targets can
   arrive as raw arrays or decoded wire messages that never went through `ImpedanceTarget`'s
   validation), a non-unit quaternion, a jump beyond `max_target_jump` / `max_target_rotation_jump`
-  from the last accepted target, or a position outside the workspace box is rejected; the
+  from the last accepted target (or the held pose), a position outside the workspace box, or a
+  feed-forward twist beyond `max_twist_linear` / `max_twist_angular` is rejected; the
   controller then holds the last safe target at k_min.
+- `clip_twist`: an accepted twist above `twist_clip_*` is scaled down to it (by norm).
+- `check_stiffness` / `clamp_stiffness`: a target's full 6x6 K must be symmetric positive
+  semi-definite (else rejected); eigenvalues above the translational / rotational bounds are
+  clamped (congruence, so the result stays PSD).
+- Speed reflexes: the compiled tick compares the measured TCP twist and joint speeds with
+  their limits (`_kernel.F_SPEED`, `F_JSPEED`); the controller then holds (docs/safety.md).
 - `clip_error`: SERL-style Cartesian error clipping, by norm (default, keeps the direction) or
   per axis.
 - `TorqueLimiter`: libfranka-style torque-rate limit (1 Nm per ms by default) then saturation
@@ -34,7 +41,10 @@ __all__ = [
     "SafetyCounters",
     "TargetGuard",
     "TorqueLimiter",
+    "check_stiffness",
+    "clamp_stiffness",
     "clip_error",
+    "clip_twist",
 ]
 
 QUAT_TOL = 1e-3  # |norm - 1| accepted on raw quaternions (renormalised); beyond: rejected
@@ -50,14 +60,19 @@ class Rejection(IntEnum):
     STALE = 4
     INVALID = 5
     NONFINITE_TORQUE = 6  # the computed torque itself was NaN/inf
+    TWIST = 7  # the feed-forward twist exceeds the hard limit (SafetyConfig.max_twist_*)
+    STIFFNESS = 8  # a full K (or D) that is not finite, symmetric and positive semi-definite
+    SPEED = 9  # the TCP speed reflex fired (SafetyConfig.max_tcp_*_speed)
+    JOINT_SPEED = 10  # the joint speed reflex fired (SafetyConfig.max_joint_speed)
 
 
-_NONE, _NONFINITE, _JUMP, _WORKSPACE, _INVALID = (
+_NONE, _NONFINITE, _JUMP, _WORKSPACE, _INVALID, _TWIST = (
     Rejection.NONE,
     Rejection.NONFINITE,
     Rejection.JUMP,
     Rejection.WORKSPACE,
     Rejection.INVALID,
+    Rejection.TWIST,
 )  # module constants: enum attribute lookups are slow on the per-target path
 
 
@@ -75,10 +90,24 @@ class SafetyCounters:
     target_workspace: int = 0  # targets rejected for leaving the workspace box
     target_stale: int = 0  # ticks on which the target was older than the timeout
     hold_ticks: int = 0  # ticks spent holding the last safe target at k_min
+    twist_clipped: int = 0  # accepted targets whose feed-forward twist was clipped to the clip limit
+    target_twist: int = 0  # targets rejected for a twist beyond the hard limit
+    stiffness_clamped: int = 0  # accepted targets whose full K had eigenvalues clamped to the bounds
+    target_stiffness: int = 0  # targets rejected for a full K/D not finite, symmetric and PSD
+    speed_reflex: int = 0  # TCP speed reflex events (each starts a hold)
+    joint_speed_reflex: int = 0  # joint speed reflex events (each starts a hold)
+    ignored_fields: int = 0  # accepted targets carrying k_st or K that the active law ignores
 
     @property
     def targets_rejected(self) -> int:
-        return self.target_nonfinite + self.target_invalid + self.target_jump + self.target_workspace
+        return (
+            self.target_nonfinite
+            + self.target_invalid
+            + self.target_jump
+            + self.target_workspace
+            + self.target_twist
+            + self.target_stiffness
+        )
 
 
 class Counters:
@@ -111,6 +140,8 @@ class TargetGuard:
         self._cos_half_rot_jump = math.cos(0.5 * min(self.max_rot_jump, math.pi))
         self.lo = tuple(float(v) for v in config.workspace_min)
         self.hi = tuple(float(v) for v in config.workspace_max)
+        self.max_twist_linear = float(config.max_twist_linear)
+        self.max_twist_angular = float(config.max_twist_angular)
 
     def check(
         self,
@@ -149,7 +180,50 @@ class TargetGuard:
         d = abs(qx * rx + qy * ry + qz * rz + qw * rw) / qn
         if d < self._cos_half_rot_jump:
             return _JUMP
+        v0, v1, v2, w0, w1, w2 = twist
+        vl, wl = self.max_twist_linear, self.max_twist_angular
+        if v0 * v0 + v1 * v1 + v2 * v2 > vl * vl or w0 * w0 + w1 * w1 + w2 * w2 > wl * wl:
+            return _TWIST
         return _NONE
+
+
+def clip_twist(twist: list[float], max_linear: float, max_angular: float) -> bool:
+    """Scale the linear and the angular part of `twist` (6, in place) down to their limits by
+    norm (direction kept); True if anything was clipped."""
+    return clip_error(twist, max_linear, max_angular, "norm")
+
+
+def check_stiffness(k: np.ndarray, tol: float) -> bool:
+    """True if the 6x6 `k` (finite) is symmetric (max |K - K^T| <= tol max(1, max |K|)) and
+    positive semi-definite (smallest eigenvalue >= -tol max(1, max |K|))."""
+    scale = tol * max(1.0, float(np.abs(k).max()))
+    if float(np.abs(k - k.T).max()) > scale:
+        return False
+    return float(np.linalg.eigvalsh(0.5 * (k + k.T)).min()) >= -scale
+
+
+def clamp_stiffness(k: np.ndarray, k_trans_max: float, k_rot_max: float) -> tuple[np.ndarray, bool]:
+    """K with the eigenvalues of its translational block clipped to [0, k_trans_max] and of its
+    rotational block to [0, k_rot_max], and whether anything changed.
+
+    K' = T K T with T = blockdiag(T_t, T_r), T_b = V diag(sqrt(min(w, max) / w)) V^T from each
+    block's eigen-decomposition A = V diag(w) V^T: T_b A T_b = V diag(min(w, max)) V^T is the
+    clipped block, and a congruence keeps K' symmetric PSD (a clipped diagonal with the coupling
+    blocks left as sent could lose that)."""
+    k = 0.5 * (k + k.T)
+    t = np.eye(6)
+    changed = False
+    for i0, bound in ((0, k_trans_max), (3, k_rot_max)):
+        w, v = np.linalg.eigh(k[i0 : i0 + 3, i0 : i0 + 3])
+        w = np.clip(w, 0.0, None)
+        if float(w.max()) > bound:
+            scale = np.where(w > bound, np.sqrt(bound / np.where(w > 0.0, w, 1.0)), 1.0)
+            t[i0 : i0 + 3, i0 : i0 + 3] = (v * scale) @ v.T
+            changed = True
+    if not changed:
+        return k, False
+    out = t @ k @ t
+    return 0.5 * (out + out.T), True
 
 
 def clip_error(

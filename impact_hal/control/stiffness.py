@@ -131,6 +131,8 @@ class StiffnessLaw(abc.ABC):
 
     name: ClassVar[str] = "law"
     kernel_kind: ClassVar[int] = kern.LAW_EXTERNAL
+    uses_k_st: ClassVar[bool] = False  # reads a target's k_st (else a k_st it carries is counted as ignored)
+    uses_stiffness: ClassVar[bool] = False  # reads a target's full 6x6 K (else counted as ignored)
 
     k_st = _scalar(kern.L_KST, "the stiffness along the motion direction (N/m)")
     k_par = _scalar(kern.L_KPAR, "modal gain along p (N/m)")
@@ -389,6 +391,8 @@ class LearnedStiffness(_DirectionalLaw):
 
     name = "learned"
     kernel_kind = kern.LAW_LEARNED
+    uses_k_st = True
+    uses_stiffness = True
 
     def __init__(
         self,
