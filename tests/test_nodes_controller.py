@@ -232,6 +232,7 @@ class FakeStepper:
         self.applied = 0
         self.events: list[tuple[str, float]] = []
         self.stamps: list[float] = []  # stamp of each applied target
+        self.sources: list[int] = []  # header source of each applied target
         self.stop_after = 10**9
         self.stop_in_wait = False
         self._stopping = False
@@ -251,6 +252,7 @@ class FakeStepper:
                 arrival, stamp = picked
                 self.applied = arrival.n
                 self.stamps.append(stamp)
+                self.sources.append(arrival.header.source)
         self.events.append(("write", self.t))
         self.t = round(self.t + self.dt, 9)
         if len([e for e in self.events if e[0] == "write"]) >= self.stop_after:
@@ -262,8 +264,8 @@ class FakeStepper:
             self._stopping = True
 
 
-def _header(stamp: float = 0.0) -> Header:
-    return Header(1, 0, 0, 7, 0, stamp, time.monotonic_ns(), 0)
+def _header(stamp: float = 0.0, source: int = 7) -> Header:
+    return Header(1, 0, 0, source, 0, stamp, time.monotonic_ns(), 0)
 
 
 def _target(stamp: float) -> ImpedanceTarget:
@@ -291,6 +293,29 @@ def test_lockstep_waits_inside_the_first_tick_and_applies_the_matching_target() 
     kinds = [k for k, _ in ctl.events]
     assert kinds[:8] == ["read", "boundary", "write", "read", "write", "read", "write", "read"]
     assert kinds.count("boundary") == 3
+
+
+def test_lockstep_takes_only_the_commanders_targets() -> None:
+    """A second source answering each boundary first (with a matching stamp) is never applied:
+    lockstep waits for the commander's answer."""
+    ctl = FakeStepper()
+    ctl.stop_after = 9
+    answered: list[float] = []
+
+    def publish_boundary(state: object) -> None:
+        t = float(state)  # type: ignore[arg-type]
+        if t not in answered:
+            answered.append(t)
+            if t == 0.0:
+                ctl.inbox.on_target(_target(t), _header(source=7))  # the first after idle commands
+            ctl.inbox.on_target(_target(t), _header(source=8))  # the intruder, first each period
+            if t > 0.0:
+                ctl.inbox.on_target(_target(t), _header(source=7))
+
+    ctl.publish_boundary = publish_boundary  # type: ignore[method-assign]
+    LockstepPacer(0.003, timeout=1.0).run(ctl)
+    assert ctl.lockstep_timeouts == 0 and ctl.sources == [7, 7, 7]
+    assert ctl.inbox.foreign == 3 and ctl.inbox.foreign_within()
 
 
 def test_lockstep_timeout_runs_on_the_wall_clock_and_resynchronises() -> None:

@@ -196,3 +196,69 @@ def test_decoded_camera_frames_reach_torch_writable(checkpoint: Path) -> None:
     assert node.targets == 1 and node.errors == 0
     assert seen and all(img.flags.writeable for img in seen[0].values())
     assert all(np.all(img == 7) for img in seen[0].values())
+
+
+class _FixedPolicy:
+    """The few things the node reads of an `ImPACTPolicy`: no cameras, a fixed target."""
+
+    class config:  # noqa: N801 - mirrors ImPACTPolicy.config
+        camera_names: tuple[str, ...] = ()
+
+    k_min = 200.0
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def select_target(self, images: dict[str, np.ndarray], state: np.ndarray, stamp: float) -> ImpedanceTarget:
+        from impact_hal.types import Pose
+
+        return ImpedanceTarget(Pose([0.4, 0.0, 0.4], [1.0, 0.0, 0.0, 0.0]), stamp, k_st=300.0)
+
+
+def test_policy_claims_command_and_tells_its_user_about_a_hold(caplog: pytest.LogCaptureFixture) -> None:
+    import logging
+
+    from test_nodes_util import wait_for
+
+    from impact_hal.config import create_robot, load_config
+    from impact_hal.nodes.policy import PolicyNode
+    from impact_hal.transport import keys
+    from impact_hal.transport.messages import (
+        CommandClaim,
+        CommandKind,
+        ControllerDiagnostics,
+        Fault,
+        RobotObservation,
+    )
+    from impact_hal.transport.node import Node
+
+    transport = TransportConfig(port=free_port())
+    node = PolicyNode(_FixedPolicy(), "polbot", transport=transport)  # type: ignore[arg-type]
+    probe = Node("probe", "polbot", transport=transport, health_period=None)
+    robot = create_robot(load_config(MOCK))
+    robot.connect()
+    claims: list[tuple[CommandClaim, int]] = []
+    probe.subscribe(keys.command("polbot"), CommandClaim, lambda m, h: claims.append((m, h.source)), with_header=True)
+    caplog.set_level(logging.WARNING, logger="impact_hal.nodes.policy")
+    try:
+        assert wait_for(node._command_pub.matched, 10.0)
+        obs = RobotObservation(robot.arm.read(), robot.ft.read(), None)
+        node._step(obs)
+        assert wait_for(lambda: len(claims) == 1, 3.0)
+        assert claims[0][0].kind == CommandKind.CLAIM and claims[0][0].node == "policy"
+        assert claims[0][1] == node._target_pub.source  # the claimant is the targets' source
+        z = np.zeros(6)
+        hold = ControllerDiagnostics(1.0, 200.0, np.eye(6), z, z, 0.0, Fault.TARGET_JUMP, holding=True)
+        node.holds.on_diagnostics(hold)
+        node.holds.on_diagnostics(hold)  # the same hold again: no new edge
+        node._step(obs)
+        node._step(obs)
+        lines = [r.getMessage() for r in caplog.records if "holds" in r.getMessage()]
+        assert len(lines) == 1 and "TARGET_JUMP" in lines[0] and "jump limits of the held pose" in lines[0]
+        assert node.counters()["controller.holds"] == 1
+        node.on_stop()
+        assert wait_for(lambda: claims[-1][0].kind == CommandKind.RELEASE, 3.0)
+    finally:
+        robot.disconnect()
+        probe.close()
+        node.close()

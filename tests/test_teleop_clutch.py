@@ -189,3 +189,20 @@ def test_mapping_is_deterministic() -> None:
 def test_bad_configs_are_refused(kwargs: dict) -> None:
     with pytest.raises(ValueError, match="must be"):
         ClutchConfig(**kwargs)
+
+
+def test_reanchor_continues_from_the_measured_tcp_and_keeps_buttons_and_gripper() -> None:
+    """After a controller hold: the next target starts at the TCP, not where the hand went."""
+    m = ClutchMapper()
+    m.update(sample(dev(0.0), trigger=0.8, t=0.0), TCP)
+    m.update(sample(dev(0.20), trigger=0.8, t=0.02, retain=True), TCP)  # the hand moved on 20 cm
+    gripper = m.target.gripper
+    held = Pose(np.array([0.41, 0.1, 0.3]), TCP.quaternion)  # where the controller holds the arm
+    m.reanchor(held)
+    assert not m.engaged and np.allclose(m.target.pose.position, held.position)
+    out = m.update(sample(dev(0.20), trigger=0.8, t=0.04, retain=True), TCP)  # same hand, retain still held
+    assert out.engaged and out.event is None  # the held retain button does not fire again
+    np.testing.assert_allclose(out.target.pose.position, held.position, atol=1e-12)
+    assert out.target.gripper == gripper and np.allclose(out.target.twist.vector(), 0.0)
+    out = m.update(sample(dev(0.21), trigger=0.8, t=0.06, retain=True), TCP)
+    np.testing.assert_allclose(out.target.pose.position, held.position + np.array([0.01, 0.0, 0.0]), atol=1e-12)

@@ -18,7 +18,15 @@ from impact_hal.errors import ValidationError
 from impact_hal.transport import codec
 from impact_hal.transport.codec import HEADER_SIZE, MAGIC, TypeId, decode, decode_with_header, encode, read_header
 from impact_hal.transport.errors import DecodeError
-from impact_hal.transport.messages import EpisodeEvent, EpisodeKind, Health, RobotObservation, Status
+from impact_hal.transport.messages import (
+    CommandClaim,
+    CommandKind,
+    EpisodeEvent,
+    EpisodeKind,
+    Health,
+    RobotObservation,
+    Status,
+)
 from impact_hal.types import ArmState, CameraFrame, ImpedanceTarget, Pose
 
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -35,7 +43,7 @@ def test_every_type_round_trips_exactly(msg: object) -> None:
 
 
 def test_all_types_registered() -> None:
-    assert len(codec.MESSAGE_TYPES) == len(TypeId) == 13
+    assert len(codec.MESSAGE_TYPES) == len(TypeId) == 14
     for cls in codec.MESSAGE_TYPES:
         assert codec._BY_ID[codec.type_id_of(cls)][0] is cls
 
@@ -152,6 +160,31 @@ def test_health_and_episode_strings() -> None:
     bad[-1] = 0xFF  # invalid UTF-8
     with pytest.raises(DecodeError):
         decode(bytes(bad))
+
+
+def test_command_claim_round_trips_and_rejects_bad_fields() -> None:
+    for claim in (CommandClaim(CommandKind.CLAIM, 1.5, "teleop"), CommandClaim(CommandKind.RELEASE)):
+        data = encode(claim, source=0xBEEF)
+        header, back = decode_with_header(data, CommandClaim)
+        assert back == claim and header.source == 0xBEEF and header.type_id == TypeId.COMMAND_CLAIM
+    assert len(encode(CommandClaim(CommandKind.CLAIM, 0.0, "teleop"))) == HEADER_SIZE + 8 + 6
+    good = encode(CommandClaim(CommandKind.CLAIM, 0.0, "policy"))
+    for offset, fmt, value in ((0, "<B", 3), (0, "<B", 0), (2, "<H", 1), (4, "<I", 1)):  # kind, reserved fields
+        bad = bytearray(good)
+        struct.pack_into(fmt, bad, HEADER_SIZE + offset, value)
+        with pytest.raises(DecodeError) as info:
+            decode(bytes(bad))
+        assert info.value.reason == "invalid"
+    bad = bytearray(good)
+    bad[HEADER_SIZE + 8] = ord("*")  # a wildcard is no node name
+    with pytest.raises(DecodeError):
+        decode(bytes(bad))
+    with pytest.raises(DecodeError) as info:
+        decode(good[:-1])  # the name runs past the payload
+    assert info.value.reason == "length"
+    for kwargs in ({"kind": 9}, {"kind": CommandKind.CLAIM, "stamp": math.nan}, {"kind": 1, "node": "a/b"}):
+        with pytest.raises(ValidationError):
+            CommandClaim(**kwargs)  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------ fuzzing

@@ -265,3 +265,52 @@ def test_client_mode(transport: TransportConfig) -> None:
     finally:
         client.close()
         peer.close()
+
+
+# ------------------------------------------------------------ sequence accounting (no session)
+
+
+def _feed(stats: object, source: int, seqs: list[int]) -> None:
+    for s in seqs:
+        stats.accept(source, s)  # type: ignore[attr-defined]
+
+
+def test_sequence_gaps_count_as_lost_across_the_u32_wrap() -> None:
+    from impact_hal.transport.node import KeyStats
+
+    st = KeyStats()
+    top = 2**32 - 3
+    _feed(st, 7, [top, top + 1, top + 2, 0, 1, 4, 5])  # wraps at 2^32; 2 and 3 lost
+    assert (st.lost, st.reordered, st.resyncs) == (2, 0, 0)
+    _feed(st, 9, [10, 9, 11, 11])  # another source: its own count; one late, one duplicate
+    assert (st.lost, st.reordered, st.resyncs) == (2, 2, 0)
+    assert st.snapshot()["reordered"] == 2 and "resyncs" not in st.snapshot()
+
+
+def test_a_forged_seq_is_a_resync_not_billions_lost() -> None:
+    """One forged far-ahead seq used to add up to 2^31 to `lost` and make every later genuine
+    message `reordered`: now it costs two resyncs, and the genuine stream counts normally."""
+    from impact_hal.transport.node import SEQ_WINDOW, KeyStats
+
+    st = KeyStats()
+    _feed(st, 5, list(range(100, 110)))
+    _feed(st, 5, [109 + 0x80000001])  # forged: far beyond the window
+    _feed(st, 5, list(range(110, 200)))  # the genuine publisher carries on
+    assert (st.lost, st.reordered, st.resyncs) == (0, 0, 2)
+    # a publisher that restarted (seq back to 0 after a long run) resyncs too; a jump just inside
+    # the window is a gap
+    _feed(st, 6, [10**6, 10**6 + 1, 0, 1, 1 + SEQ_WINDOW])
+    assert (st.lost, st.reordered, st.resyncs) == (SEQ_WINDOW - 1, 0, 3)
+
+
+def test_a_forged_seq_within_the_window_costs_a_bounded_count() -> None:
+    from impact_hal.transport.node import RESYNC_AFTER, KeyStats
+
+    st = KeyStats()
+    _feed(st, 5, [10, 11])
+    _feed(st, 5, [11 + 1000])  # forged, plausible: 999 "lost"
+    _feed(st, 5, list(range(12, 112)))  # genuine: behind it for RESYNC_AFTER messages, then resynced
+    assert st.lost == 999 and st.reordered == RESYNC_AFTER and st.resyncs == 1
+    # a genuine late message is a gap when it is missed, then reordered (no resync)
+    _feed(st, 5, [113, 112, 114])
+    assert (st.reordered, st.resyncs, st.lost) == (RESYNC_AFTER + 1, 1, 1000)

@@ -10,6 +10,8 @@ import numpy as np
 from hypothesis import strategies as st
 
 from impact_hal.transport.messages import (
+    CommandClaim,
+    CommandKind,
     ControllerDiagnostics,
     EpisodeEvent,
     EpisodeKind,
@@ -154,6 +156,8 @@ episodes = st.builds(
     EpisodeEvent, st.sampled_from(list(EpisodeKind)), st.integers(0, 2**32 - 1), stamps, st.text(max_size=40)
 )
 
+claims = st.builds(CommandClaim, st.sampled_from(list(CommandKind)), stamps, st.one_of(st.just(""), names))
+
 any_message = st.one_of(
     poses,
     twists,
@@ -168,6 +172,7 @@ any_message = st.one_of(
     diagnostics(),
     healths,
     episodes,
+    claims,
 )
 
 

@@ -132,3 +132,45 @@ def test_raw_client_reads_state_and_drives_target() -> None:
     finally:
         client.close()
         node.close()
+
+
+def make_claim(kind: int, name: bytes = b"client", source: int = 0x5EED) -> bytes:
+    """docs/wire.md, CommandClaim (type 14): u8 kind, u8 name length, u16 + u32 reserved, name."""
+    payload = struct.pack("<BBHI", kind, len(name), 0, 0) + name
+    return HEADER.pack(b"IMPH", 1, 14, 0, source, 0, 0.0, time.monotonic_ns(), len(payload), 0) + payload
+
+
+def test_raw_claim_and_release_reach_the_commander_inbox() -> None:
+    """A claim sent per the page makes its source the commander; another source's raw target is
+    then rejected; the release hands command over."""
+    from impact_hal.nodes.common import TargetInbox
+    from impact_hal.transport.messages import CommandClaim
+
+    port = free_port()
+    node = Node("inbox", "wirebot", transport=TransportConfig(port=port), health_period=None)
+    inbox = TargetInbox(timeout=5.0)
+    node.subscribe(keys.target("wirebot"), ImpedanceTarget, inbox.on_target, with_header=True)
+    node.subscribe(keys.command("wirebot"), CommandClaim, inbox.on_command, with_header=True)
+    session = raw_session(port)
+    try:
+        cmd = session.declare_publisher("impact/wirebot/command")
+        tgt = session.declare_publisher("impact/wirebot/target")
+        deadline = time.monotonic() + 10.0
+        while inbox.commander != 0x5EED and time.monotonic() < deadline:
+            cmd.put(make_claim(1))
+            time.sleep(0.05)
+        assert inbox.commander == 0x5EED and inbox.commander_name == "client"
+        deadline = time.monotonic() + 5.0
+        while inbox.foreign == 0 and time.monotonic() < deadline:
+            tgt.put(make_target([0.4, 0.0, 0.4], [1.0, 0.0, 0.0, 0.0], source=0xBAD))
+            time.sleep(0.02)
+        assert inbox.foreign >= 1 and inbox.latest is None
+        cmd.put(make_claim(2))
+        deadline = time.monotonic() + 5.0
+        while inbox.latest is None and time.monotonic() < deadline:
+            tgt.put(make_target([0.4, 0.0, 0.4], [1.0, 0.0, 0.0, 0.0], source=0xBAD))
+            time.sleep(0.02)
+        assert inbox.commander == 0xBAD and inbox.releases == 1 and inbox.latest is not None
+    finally:
+        session.close()
+        node.close()

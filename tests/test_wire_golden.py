@@ -29,7 +29,16 @@ import pytest
 from impact_hal.errors import ValidationError
 from impact_hal.transport.codec import HEADER_SIZE, decode_with_header, encode
 from impact_hal.transport.errors import DecodeError
-from impact_hal.transport.messages import ControllerDiagnostics, EpisodeEvent, EpisodeKind, Fault, Health, Status
+from impact_hal.transport.messages import (
+    CommandClaim,
+    CommandKind,
+    ControllerDiagnostics,
+    EpisodeEvent,
+    EpisodeKind,
+    Fault,
+    Health,
+    Status,
+)
 from impact_hal.transport.messages import RobotObservation as Obs
 from impact_hal.types import (
     ArmState,
@@ -61,6 +70,7 @@ ALLOWED_FLAGS = {
     "ControllerDiagnostics": 0b1,
     "Health": 0,
     "EpisodeEvent": 0,
+    "CommandClaim": 0,
 }
 
 # Binary-exact values where possible, so every other language reads the same numbers.
@@ -133,6 +143,8 @@ def _cases() -> dict[str, Callable[[], Any]]:
             "recorder", Status.DEGRADED, 12.5, 5.0, {"target.rx": 3, "frames": 2**40}, "slow disk"
         ),
         "episode_event": lambda: EpisodeEvent(EpisodeKind.RETAIN, 4, 9.0, "wipe the whiteboard"),
+        "command_claim": lambda: CommandClaim(CommandKind.CLAIM, 6.5, "teleop"),
+        "command_release": lambda: CommandClaim(CommandKind.RELEASE, 7.0, ""),
         "controller_diagnostics": lambda: _diagnostics(False),
         "controller_diagnostics_holding": lambda: _diagnostics(True),
         "robot_observation": lambda: _observation(False, False),
@@ -248,6 +260,7 @@ def test_reserved_fields_must_be_zero(golden: dict[str, Any]) -> None:
         "arm_state": [(HEADER_SIZE + 4, "<I")],
         "robot_observation": [(HEADER_SIZE + 4, "<I")],
         "controller_diagnostics": [(HEADER_SIZE + 4, "<I")],
+        "command_claim": [(HEADER_SIZE + 2, "<H"), (HEADER_SIZE + 4, "<I")],
     }
     for name, places in offsets.items():
         for offset, fmt in places:

@@ -13,6 +13,7 @@ import ctypes
 import gc
 import itertools
 import logging
+import math
 import os
 import queue
 import sys
@@ -27,15 +28,21 @@ from impact_hal.config import ImpactConfig, load_config
 from impact_hal.console import EXIT_BAD_INPUT
 from impact_hal.errors import ImpactError
 from impact_hal.transport.codec import Header
+from impact_hal.transport.messages import CommandClaim, CommandKind, ControllerDiagnostics, Fault
 from impact_hal.transport.session import TransportConfig, add_transport_arguments, transport_from_args
 from impact_hal.types import ImpedanceTarget
 
 __all__ = [
+    "COMMANDER_TIMEOUT",
+    "FOREIGN_WINDOW",
+    "HOLD_FAULTS",
     "Arrival",
+    "HoldWatch",
     "LoopTuning",
     "TargetInbox",
     "Worker",
     "add_common_arguments",
+    "describe_hold",
     "load_node_config",
     "node_parser",
     "node_transport",
@@ -126,40 +133,195 @@ class Arrival:
     n: int
 
 
-class TargetInbox:
-    """Latest-wins holder of the target stream, written by Zenoh's thread, read by the control loop.
+COMMANDER_TIMEOUT = 0.1  # s of silence after which the commander lapses (the node passes its target timeout)
+FOREIGN_WINDOW = 0.5  # s: a target rejected from another source within this raises MULTIPLE_SOURCES
 
-    One reference assignment per message, so the reader sees a consistent `Arrival` without a
-    lock; `event` wakes a loop that waits for a target (lockstep). It also remembers when each
-    publisher (header ``source``) last sent, to report several publishers driving one robot.
+
+class TargetInbox:
+    """Latest-wins holder of the target stream, written by Zenoh's thread, read by the control loop,
+    that accepts targets from **one commander at a time** (docs/wire.md, "One commander").
+
+    The commander is a publisher, named by its header ``source``: the first source whose target
+    (or `CommandClaim` CLAIM) arrives while there is none, or after the commander has been
+    silent (no target, no claim) for longer than `timeout` s (wall clock), or right after it
+    released command. A claim while another commander is active is refused; targets from any
+    other source are rejected: they never reach the slot the loop reads, and are counted
+    (`foreign`), and `foreign_within` reports them for the MULTIPLE_SOURCES fault bit.
+
+    An accepted target is one reference assignment, so the reader sees a consistent `Arrival`
+    without a lock; `event` wakes a loop that waits for a target (lockstep).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, timeout: float = COMMANDER_TIMEOUT) -> None:
+        if not timeout > 0.0:
+            raise ValueError(f"commander timeout must be > 0 s, got {timeout}")
+        self.timeout = float(timeout)
         self._slot: Arrival | None = None
         self._counter = itertools.count(1)
-        self._sources: dict[int, float] = {}
+        self._lock = threading.Lock()  # the commander's identity: Zenoh may call back from several threads
+        self.commander = 0  # source id of the commander (0: none)
+        self.commander_name = ""  # as its last claim gave it ("" without a claim)
+        self._commander_seen = -math.inf  # monotonic s of its last target or claim
+        self._foreign_seen = -math.inf  # monotonic s of the last rejected target
+        self.foreign = 0  # targets rejected: not from the commander
+        self.handovers = 0  # commanders after the first
+        self.claims = 0  # claims granted (including a commander's repeated claims)
+        self.claims_refused = 0  # claims while another commander was active
+        self.releases = 0
         self.event = threading.Event()
 
+    def _take(self, source: int, now: float) -> bool:
+        """Make `source` the commander if it is one, or if none is active (caller holds the lock)."""
+        if source == self.commander:
+            self._commander_seen = now
+            return True
+        if self.commander and now - self._commander_seen <= self.timeout:
+            return False
+        if self.commander or self._slot is not None:
+            self.handovers += 1
+            log.info("target inbox: source %08x takes command (previous %08x)", source, self.commander)
+        self.commander = source
+        self.commander_name = ""
+        self._commander_seen = now
+        return True
+
     def on_target(self, msg: ImpedanceTarget, header: Header) -> None:
-        """Subscriber callback (a Zenoh thread): one reference swap, then the bookkeeping."""
+        """Subscriber callback (a Zenoh thread): the commander's target is one reference swap;
+        another source's is counted and dropped."""
         now = time.monotonic()
+        with self._lock:
+            ok = self._take(header.source, now)
+            if not ok:
+                self.foreign += 1
+                self._foreign_seen = now
+                if self.foreign in (1, 10, 100) or self.foreign % 1000 == 0:
+                    log.warning(
+                        "target inbox: rejected %d target(s) from source %08x: %08x%s commands",
+                        self.foreign,
+                        header.source,
+                        self.commander,
+                        f" ({self.commander_name})" if self.commander_name else "",
+                    )
+                return
         self._slot = Arrival(msg, header, now, next(self._counter))
-        sources = self._sources
-        if len(sources) > 64:
-            sources.clear()
-        sources[header.source] = now
         event = self.event
         if not event.is_set():  # set() takes the condition's lock; a reader clears it before waiting
             event.set()
+
+    def on_command(self, msg: CommandClaim, header: Header) -> None:
+        """Subscriber callback for `CommandClaim`: claim (granted unless another commander is
+        active) or release (only the commander's own counts)."""
+        now = time.monotonic()
+        with self._lock:
+            if msg.kind == CommandKind.RELEASE:
+                if header.source == self.commander:
+                    self.releases += 1
+                    self.commander = 0
+                    self.commander_name = ""
+                    self._commander_seen = -math.inf
+                    log.info("target inbox: source %08x (%s) released command", header.source, msg.node or "?")
+                return
+            if self._take(header.source, now):
+                self.claims += 1
+                self.commander_name = msg.node
+            else:
+                self.claims_refused += 1
+                self._foreign_seen = now
 
     @property
     def latest(self) -> Arrival | None:
         return self._slot
 
-    def sources_within(self, window: float, now: float | None = None) -> int:
-        """How many distinct publishers sent a target in the last `window` seconds."""
+    def commander_active(self, now: float | None = None) -> bool:
+        """True while a commander holds command (heard from within `timeout`)."""
         t = time.monotonic() if now is None else now
-        return sum(1 for last in list(self._sources.values()) if t - last <= window)
+        return bool(self.commander) and t - self._commander_seen <= self.timeout
+
+    def foreign_within(self, window: float = FOREIGN_WINDOW, now: float | None = None) -> bool:
+        """True if a target (or claim) from another source was rejected in the last `window` s."""
+        t = time.monotonic() if now is None else now
+        return t - self._foreign_seen <= window
+
+    def counters(self) -> dict[str, int]:
+        """``command.*`` counters for health."""
+        return {
+            "command.foreign_targets": self.foreign,
+            "command.handovers": self.handovers,
+            "command.claims": self.claims,
+            "command.claims_refused": self.claims_refused,
+            "command.releases": self.releases,
+        }
+
+
+# Why a controller holds (fault bits of a holding diagnostics message), for a client's user:
+# the reason, and in an operator's words what ends the hold.
+HOLD_FAULTS: dict[Fault, tuple[str, str]] = {
+    Fault.TARGET_STALE: ("no target arrived within the watchdog timeout", "fresh targets (a gap in the target stream)"),
+    Fault.TARGET_INVALID: (
+        "a target was malformed (NaN / inf, non-unit quaternion, bad k_st)",
+        "a valid target (finite numbers)",
+    ),
+    Fault.TARGET_JUMP: (
+        "a target was beyond the jump limit from the held pose",
+        "a target within the jump limit of the held pose",
+    ),
+    Fault.WORKSPACE: ("a target was outside the workspace box", "a target inside the workspace box: move back"),
+    Fault.TARGET_LIMIT: (
+        "a target's twist was beyond the hard limit, or its K / D not symmetric PSD",
+        "a slower target (twist under the hard limit) with a valid K",
+    ),
+    Fault.SPEED_REFLEX: (
+        "the TCP or a joint moved faster than the speed reflex allows",
+        "the arm to slow below the reflex limit",
+    ),
+    Fault.TORQUE_LIMIT: ("the computed torque was not finite", "finite joint torques"),
+    Fault.BACKEND: ("the robot backend reported an error", "the robot backend to recover"),
+}
+# Fault bits that are no hold: notes for the user.
+NOTE_FAULTS: dict[Fault, str] = {
+    Fault.ENERGY_TANK: "energy tank empty",
+    Fault.MULTIPLE_SOURCES: "another node sends targets (rejected)",
+    Fault.IGNORED_FIELDS: "the law ignores this node's k_st / K",
+}
+HOLD_MASK = Fault(sum(int(f) for f in HOLD_FAULTS))
+
+
+def describe_hold(diag: ControllerDiagnostics) -> str:
+    """One sentence for a client's user: why the controller holds, and the resume rule."""
+    bits = diag.faults & HOLD_MASK
+    reasons = [why for f, (why, _) in HOLD_FAULTS.items() if bits & f] or ["the controller rejected a target"]
+    names = "|".join(f.name or "" for f in HOLD_FAULTS if bits & f) or "HOLD"
+    return (
+        f"controller holds the last accepted pose at k_min ({names}): {'; '.join(reasons)}. "
+        "It resumes on the next target within the jump limits of the held pose "
+        "(SafetyConfig.max_target_jump / max_target_rotation_jump; the TCP rests near it)"
+    )
+
+
+class HoldWatch:
+    """A client's view of the controller's holds, from the diagnostics stream.
+
+    `on_diagnostics` (a Zenoh callback) notes an **edge**: holding starts, or the reason bits
+    of a hold change (a stale target, then a jump); the client's loop thread `take`s it and
+    acts (log, re-anchor). `holding` is the newest state."""
+
+    def __init__(self) -> None:
+        self.holding = False
+        self.holds = 0  # edges seen
+        self._bits = Fault.NONE
+        self._pending: ControllerDiagnostics | None = None
+
+    def on_diagnostics(self, diag: ControllerDiagnostics) -> None:
+        bits = diag.faults & HOLD_MASK if diag.holding else Fault.NONE
+        if diag.holding and (not self.holding or bits != self._bits):
+            self._pending = diag
+            self.holds += 1
+        self.holding, self._bits = diag.holding, bits
+
+    def take(self) -> ControllerDiagnostics | None:
+        """The newest hold edge not yet taken, or None."""
+        diag, self._pending = self._pending, None
+        return diag
 
 
 Job = Callable[[], object]

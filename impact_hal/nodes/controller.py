@@ -2,7 +2,11 @@
 
 ``python -m impact_hal.nodes.controller --config configs/mujoco_wipe.toml [--clock realtime|lockstep]``
 
-- subscribes to ``impact/<robot>/target`` (`ImpedanceTarget`, latest wins);
+- subscribes to ``impact/<robot>/target`` (`ImpedanceTarget`, latest wins) and ``command``
+  (`CommandClaim`): targets are accepted from one commander at a time (`TargetInbox`; the
+  first source after idle, or one that claims while none is active; it lapses after
+  `target_timeout` of silence or on its release); another source's are rejected, counted
+  (``command.foreign_targets``) and raise MULTIPLE_SOURCES;
 - publishes ``state`` (`RobotObservation`, every `state_rate` Hz of the backend clock, 250 by
   default, up to every tick), ``diagnostics`` (`ControllerDiagnostics`: K_c, k_st, F_c, pose
   error, target age, fault bits; `diagnostics_rate` Hz and at once whenever holding starts or
@@ -20,9 +24,10 @@ thread that encodes and sends them; the subscriber only decodes and stores the n
 Watchdog: a target is restamped with its arrival time in the backend clock (realtime: now
 minus the time it waited; lockstep: the period's start), and the controller's own
 ``target_timeout`` check (`SafetyConfig.target_timeout`, 0.1 s unless configured) holds the last
-safe pose at ``k_min`` once the newest target is older than that; tracking resumes with the
-next fresh target. Holding is published at once (diagnostics ``holding`` + fault bits, health
-DEGRADED with the reason). The clocks are `impact_hal.nodes.clock`'s pacers.
+safe pose at ``k_min`` once the newest target is older than that; any hold (stale, rejected
+target, speed reflex) ends on the next target within the jump limits of the held pose.
+Holding is published at once (diagnostics ``holding`` + fault bits, health DEGRADED with the
+reason and what ends the hold). The clocks are `impact_hal.nodes.clock`'s pacers.
 
 Progress: every `progress` s of backend time (5 by default, ``--progress 0``: never) one log
 line with the sim time, the real-time factor, the task's progress where the scene has one
@@ -63,7 +68,14 @@ from impact_hal.nodes.common import (
 )
 from impact_hal.transport import keys
 from impact_hal.transport.keys import QoS
-from impact_hal.transport.messages import ControllerDiagnostics, Fault, Health, RobotObservation, Status
+from impact_hal.transport.messages import (
+    CommandClaim,
+    ControllerDiagnostics,
+    Fault,
+    Health,
+    RobotObservation,
+    Status,
+)
 from impact_hal.transport.node import Node
 from impact_hal.transport.watchdog import DEFAULT_TIMEOUT
 from impact_hal.types import ArmState, CameraFrame, ImpedanceTarget, Wrench
@@ -74,7 +86,7 @@ if TYPE_CHECKING:
     from impact_hal.interfaces import Robot
     from impact_hal.transport.session import TransportConfig
 
-__all__ = ["ControllerNode", "ControllerOptions", "faults_of", "main", "to_wire"]
+__all__ = ["ControllerNode", "ControllerOptions", "faults_of", "hold_detail", "main", "to_wire"]
 
 log = logging.getLogger(__name__)
 
@@ -86,8 +98,11 @@ REJECTION_FAULTS: dict[str, Fault] = {
     "JUMP": Fault.TARGET_JUMP,
     "WORKSPACE": Fault.WORKSPACE,
     "NONFINITE_TORQUE": Fault.TORQUE_LIMIT,
+    "TWIST": Fault.TARGET_LIMIT,
+    "STIFFNESS": Fault.TARGET_LIMIT,
+    "SPEED": Fault.SPEED_REFLEX,
+    "JOINT_SPEED": Fault.SPEED_REFLEX,
 }
-SOURCES_WINDOW = 0.5  # s: two publishers within this window -> MULTIPLE_SOURCES
 
 
 @dataclass(frozen=True)
@@ -124,13 +139,24 @@ class ControllerOptions:
 
 
 def faults_of(diag: ControlDiagnostics, sources: int = 1) -> Fault:
-    """The fault bits of a controller snapshot: why it holds, an empty tank, several publishers."""
+    """The fault bits of a controller snapshot: why it holds, an empty tank, fields of the last
+    accepted target that the active law ignores, and (`sources` > 1) targets rejected from a
+    source that is not the commander."""
     faults = REJECTION_FAULTS.get(diag.rejection, Fault.NONE) if diag.holding else Fault.NONE
     if diag.tank_energy is not None and diag.tank_energy <= 0.0:
         faults |= Fault.ENERGY_TANK
+    if diag.ignored_fields:
+        faults |= Fault.IGNORED_FIELDS
     if sources > 1:
         faults |= Fault.MULTIPLE_SOURCES
     return faults
+
+
+def hold_detail(diag: ControlDiagnostics) -> str:
+    """Health detail while holding: why, and what ends the hold (the controller's own words)."""
+    reason = REJECTION_FAULTS.get(diag.rejection, Fault.NONE).name or diag.rejection or "hold"
+    waiting = diag.waiting_for or "a target within the jump limits of the held pose"
+    return f"holding at k_min: {reason} ({diag.rejection}); waiting for {waiting}"
 
 
 def to_wire(diag: ControlDiagnostics, target_age: float, faults: Fault) -> ControllerDiagnostics:
@@ -235,8 +261,10 @@ class ControllerNode(Node):
         self._cam_pubs = {c: self.publisher(keys.camera(robot_name, c), CameraFrame, qos=qos("camera")) for c in cams}
         self._cams = _CameraSchedule(cams, opts.camera_fps, self.robot.now())
         self.worker = Worker(f"{self.name}-publish")
-        self.inbox = TargetInbox()
+        # one commander at a time; it lapses after the watchdog's timeout of silence (wall s)
+        self.inbox = TargetInbox(timeout)
         self.subscribe(keys.target(robot_name), ImpedanceTarget, self.inbox.on_target, with_header=True)
+        self.subscribe(keys.command(robot_name), CommandClaim, self.inbox.on_command, with_header=True)
         self._pacer = make_pacer(
             opts.clock, self.simulated, opts.period, opts.lockstep_timeout, opts.start_timeout, opts.spin
         )
@@ -250,6 +278,8 @@ class ControllerNode(Node):
         self._new_arrival: Arrival | None = None  # applied, not yet ticked (for target_hooks)
         self._holding = False
         self._hold_reason = Fault.NONE
+        self._hold_detail = ""
+        self._hold_key = ("", "")
         self._tau_prev = [0.0] * self.robot.spec.dof
         self.tau_max_abs = 0.0
         self.tau_max_step = 0.0
@@ -395,6 +425,8 @@ class ControllerNode(Node):
 
     def _on_diagnostics(self, state: ArmState, wrench: Wrench, diag: ControlDiagnostics) -> None:
         self._diag_pub.put(self._wire(diag, state.stamp))
+        if diag.holding and self._holding and (diag.rejection, diag.waiting_for) != self._hold_key:
+            self._note_hold(diag)  # still holding, for another reason (a stale target, then a jump)
         k = diag.k_st
         if k > self._k_st_window:
             self._k_st_window = k
@@ -403,16 +435,23 @@ class ControllerNode(Node):
 
     def _wire(self, diag: ControlDiagnostics, now: float) -> ControllerDiagnostics:
         age = math.inf if self._arrival_stamp is None else max(0.0, now - self._arrival_stamp)
-        return to_wire(diag, age, faults_of(diag, self.inbox.sources_within(SOURCES_WINDOW)))
+        return to_wire(diag, age, faults_of(diag, 2 if self.inbox.foreign_within() else 1))
+
+    def _note_hold(self, diag: ControlDiagnostics) -> None:
+        """Remember why the controller holds (health reads it from its own thread)."""
+        holding = diag.holding
+        self._hold_key = (diag.rejection, diag.waiting_for) if holding else ("", "")
+        self._hold_reason = REJECTION_FAULTS.get(diag.rejection, Fault.NONE) if holding else Fault.NONE
+        self._hold_detail = hold_detail(diag) if holding else ""
 
     def _on_hold_edge(self, holding: bool) -> None:
         """Publish a hold (or its end) at once: diagnostics now, health from the worker."""
         diag = self.controller.diagnostics()
         self._diag_pub.put(self._wire(diag, diag.stamp))
-        self._hold_reason = REJECTION_FAULTS.get(diag.rejection, Fault.NONE) if holding else Fault.NONE
+        self._note_hold(diag)
         if holding:
             self.hold_events += 1
-            log.warning("%s: holding the last pose at k_min (%s) at t=%.3f s", self.name, diag.rejection, diag.stamp)
+            log.warning("%s: %s (t=%.3f s)", self.name, self._hold_detail, diag.stamp)
         else:
             log.info("%s: tracking again at t=%.3f s", self.name, diag.stamp)
         if self.worker is not None:
@@ -464,7 +503,11 @@ class ControllerNode(Node):
         if self._failure:
             return Status.FAULT, self._failure
         if self._holding:
-            return max(status, Status.DEGRADED), f"holding at k_min: {self._hold_reason.name or 'hold'}"
+            return max(status, Status.DEGRADED), self._hold_detail or f"holding at k_min: {self._hold_reason.name}"
+        if self.inbox.foreign_within():
+            inbox = self.inbox
+            who = f"{inbox.commander:08x}" + (f" ({inbox.commander_name})" if inbox.commander_name else "")
+            return max(status, Status.DEGRADED), f"rejecting targets from other sources: {who} commands"
         if self._arrival_stamp is None and status == Status.OK:
             return status, "waiting for the first target"
         return status, detail
@@ -474,13 +517,11 @@ class ControllerNode(Node):
         if not self._ready:
             return out
         c = self.controller.counters
+        out |= {f"control.{f.name}": getattr(c, f.name) for f in dataclasses.fields(c)}  # every safety event
+        out |= self.inbox.counters()
         out |= {
             "loop.ticks": self.loop.ticks,
-            "control.hold_ticks": c.hold_ticks,
-            "control.target_stale": c.target_stale,
             "control.targets_rejected": c.targets_rejected,
-            "control.torque_saturated": c.torque_saturated,
-            "control.torque_rate_limited": c.torque_rate_limited,
             "control.hold_events": self.hold_events,
             "tau.max_abs_mNm": round(self.tau_max_abs * 1e3),
             "tau.max_step_mNm": round(self.tau_max_step * 1e3),

@@ -25,6 +25,13 @@ its own config names another law). Until every camera has delivered a frame the 
 nothing, or with ``--lockstep`` (a lockstep controller needs an answer every period) it holds
 the pose the robot was in when the node started at ``k_min``. An ``EpisodeEvent`` START on
 ``episode`` resets the policy (drops the ensembling history); so does the node's start.
+
+Command: the node claims command of the robot (`CommandClaim` on ``command``, with its targets'
+source) before its first target, keeps the claim alive on steps without a target and releases
+it when it stops (docs/wire.md, "One commander"). On a hold edge seen on ``diagnostics`` it logs
+one line with the reason and the resume rule: the controller resumes on a target within the
+jump limits of the held pose, which a policy's next prediction usually is (the TCP rests near
+the held pose); if its targets stay too far, reset the episode or move the robot back.
 """
 
 from __future__ import annotations
@@ -42,9 +49,17 @@ import numpy as np
 
 from impact_hal.dataset.features import state_vector
 from impact_hal.errors import ConfigError, ImpactError
-from impact_hal.nodes.common import node_parser, node_transport, run_node
+from impact_hal.nodes.common import HoldWatch, describe_hold, node_parser, node_transport, run_node
 from impact_hal.transport import keys
-from impact_hal.transport.messages import EpisodeEvent, EpisodeKind, RobotObservation, Status
+from impact_hal.transport.messages import (
+    CommandClaim,
+    CommandKind,
+    ControllerDiagnostics,
+    EpisodeEvent,
+    EpisodeKind,
+    RobotObservation,
+    Status,
+)
 from impact_hal.transport.node import Node
 from impact_hal.types import CameraFrame, GripperState, ImpedanceTarget, Pose
 
@@ -96,10 +111,14 @@ class PolicyNode(Node):
         self._next_due = -float("inf")
         self._hold_pose: Pose | None = None
         self._reset_pending = True
+        self._claimed = False
+        self.holds = HoldWatch()
         self.subscribe(keys.state(robot), RobotObservation, self._on_state)
         self.subscribe(keys.cameras_all(robot), CameraFrame, self._on_frame)
         self.subscribe(keys.episode(robot), EpisodeEvent, self._on_event)
+        self.subscribe(keys.diagnostics(robot), ControllerDiagnostics, self.holds.on_diagnostics)
         self._target_pub = self.publisher(keys.target(robot), ImpedanceTarget)
+        self._command_pub = self.publisher(keys.command(robot), CommandClaim, source=self._target_pub.source)
 
     # ------------------------------------------------------------------ Zenoh callbacks
 
@@ -137,6 +156,17 @@ class PolicyNode(Node):
             self._reset_pending = False
             self.policy.reset()
             self.resets += 1
+        edge = self.holds.take()
+        if edge is not None:
+            log.warning(
+                "%s: %s. The policy's next target must be within that limit (TCP now at %s); if the hold "
+                "lasts, reset the episode or bring the robot back",
+                self.name,
+                describe_hold(edge),
+                np.round(obs.arm.tcp_pose.position, 3).tolist(),
+            )
+        if not self._claimed:
+            self._claim(CommandKind.CLAIM, obs.stamp)
         self.steps += 1
         frames = self._frames
         missing = [c for c in self.cameras if c not in frames]
@@ -147,6 +177,8 @@ class PolicyNode(Node):
             if self.every_step:
                 self._put(ImpedanceTarget(self._hold_pose, obs.stamp, k_st=self.policy.k_min))
                 self.standing += 1
+            else:
+                self._claim(CommandKind.CLAIM, obs.stamp)  # nothing to send: keep command
             return
         # decoded frames are read-only views of the message: torch warns on (and may not) share those
         images = {c: _writable(frames[c].rgb) for c in self.cameras}
@@ -158,6 +190,7 @@ class PolicyNode(Node):
             self.errors += 1
             if self.errors in (1, 10, 100) or self.errors % 1000 == 0:
                 log.warning("%s: no target at t=%.3f s: %s (%d so far)", self.name, obs.stamp, exc, self.errors)
+            self._claim(CommandKind.CLAIM, obs.stamp)
             return
         dt = time.perf_counter() - t0
         if dt > self.infer_max_s:
@@ -168,6 +201,14 @@ class PolicyNode(Node):
 
     def _put(self, target: ImpedanceTarget) -> None:
         self._target_pub.put(target)
+
+    def _claim(self, kind: CommandKind, stamp: float) -> None:
+        self._command_pub.put(CommandClaim(kind, stamp, self.name))
+        self._claimed = kind == CommandKind.CLAIM
+
+    def on_stop(self) -> None:
+        if self._claimed:
+            self._claim(CommandKind.RELEASE, 0.0)
 
     # ------------------------------------------------------------------ health
 
@@ -192,6 +233,7 @@ class PolicyNode(Node):
             "policy.errors": self.errors,
             "policy.resets": self.resets,
             "policy.infer_max_ms": round(self.infer_max_s * 1e3),
+            "controller.holds": self.holds.holds,
         }
         return {k: v for k, v in out.items() if v}
 

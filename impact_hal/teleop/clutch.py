@@ -20,7 +20,7 @@ Deterministic, no I/O, no clock: time comes from the samples (or the caller's `s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
@@ -145,6 +145,17 @@ class ClutchMapper:
         self._last_stamp: float | None = None
         self._twist = np.zeros(6)
         self.engagements = 0
+
+    def reanchor(self, tcp_pose: Pose) -> None:
+        """Re-anchor on the measured TCP (after a controller hold): the last target becomes
+        `tcp_pose` at rest and the next engaged sample anchors there, so the next target is
+        within the controller's jump limit. Button history and the gripper command are kept, so
+        a held retain button does not fire again and a held object is not dropped."""
+        if self._target is not None:
+            self._target = replace(self._target, pose=tcp_pose, twist=Twist())
+        self._twist = np.zeros(6)
+        self._engaged = False
+        self._device_ref = self._robot_ref = None
 
     # ---------------------------------------------------------------- queries
 

@@ -12,6 +12,8 @@ from impact_hal.transport import keys
 from impact_hal.transport.codec import Header, TypeId, decode, decode_with_header, encode
 from impact_hal.transport.errors import DecodeError, TransportError
 from impact_hal.transport.messages import (
+    CommandClaim,
+    CommandKind,
     ControllerDiagnostics,
     EpisodeEvent,
     EpisodeKind,
@@ -23,6 +25,8 @@ from impact_hal.transport.messages import (
 from impact_hal.transport.watchdog import Watchdog
 
 __all__ = [
+    "CommandClaim",
+    "CommandKind",
     "ControllerDiagnostics",
     "DecodeError",
     "EpisodeEvent",

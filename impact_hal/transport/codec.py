@@ -25,6 +25,7 @@ import numpy as np
 from impact_hal.errors import ValidationError
 from impact_hal.transport.errors import DecodeError
 from impact_hal.transport.messages import (
+    CommandClaim,
     ControllerDiagnostics,
     EpisodeEvent,
     Health,
@@ -81,6 +82,7 @@ Message = (
     | ControllerDiagnostics
     | Health
     | EpisodeEvent
+    | CommandClaim
 )
 T = TypeVar("T")
 
@@ -101,6 +103,7 @@ class TypeId(IntEnum):
     CONTROLLER_DIAGNOSTICS = 11
     HEALTH = 12
     EPISODE_EVENT = 13
+    COMMAND_CLAIM = 14
 
 
 # Flag bits (header bytes 6-7), per type.
@@ -189,6 +192,7 @@ _U32X2 = struct.Struct("<II")
 _CAM = struct.Struct("<HHBBH")
 _HEALTH = struct.Struct("<BBHHH")
 _EPISODE = struct.Struct("<BBHI")
+_CLAIM = struct.Struct("<BBHI")  # kind, node name length, reserved u16, reserved u32
 _U8 = struct.Struct("<B")
 
 
@@ -297,6 +301,11 @@ def _enc_health(m: Health) -> Encoded:
 def _enc_episode(m: EpisodeEvent) -> Encoded:
     task = _utf8(m.task)
     return 0, m.stamp, _EPISODE.pack(int(m.kind), 0, len(task), m.episode) + task
+
+
+def _enc_claim(m: CommandClaim) -> Encoded:
+    node = _utf8(m.node)
+    return 0, m.stamp, _CLAIM.pack(int(m.kind), len(node), 0, 0) + node
 
 
 # --------------------------------------------------------------------------- fast construction
@@ -653,6 +662,15 @@ def _dec_episode(r: _Reader, flags: int, stamp: float) -> EpisodeEvent:
     return EpisodeEvent(kind, episode, stamp, task)
 
 
+def _dec_claim(r: _Reader, flags: int, stamp: float) -> CommandClaim:
+    kind, name_len, reserved16, reserved32 = r.unpack(_CLAIM, "CommandClaim header")
+    if reserved16 != 0 or reserved32 != 0:
+        raise DecodeError("invalid", "CommandClaim: reserved fields must be 0")
+    node = r.text(name_len, "CommandClaim node")
+    r.finish("CommandClaim")
+    return CommandClaim(kind, stamp, node)
+
+
 # --------------------------------------------------------------------------- registry
 
 _Enc = Callable[[Any], Encoded]
@@ -672,6 +690,7 @@ _BY_TYPE: dict[type, tuple[TypeId, _Enc]] = {
     ControllerDiagnostics: (TypeId.CONTROLLER_DIAGNOSTICS, _enc_diagnostics),
     Health: (TypeId.HEALTH, _enc_health),
     EpisodeEvent: (TypeId.EPISODE_EVENT, _enc_episode),
+    CommandClaim: (TypeId.COMMAND_CLAIM, _enc_claim),
 }
 
 # type id -> (class, decoder, allowed flag bits)
@@ -689,6 +708,7 @@ _BY_ID: dict[int, tuple[type, _Dec, int]] = {
     TypeId.CONTROLLER_DIAGNOSTICS: (ControllerDiagnostics, _dec_diagnostics, DIAG_HOLDING),
     TypeId.HEALTH: (Health, _dec_health, 0),
     TypeId.EPISODE_EVENT: (EpisodeEvent, _dec_episode, 0),
+    TypeId.COMMAND_CLAIM: (CommandClaim, _dec_claim, 0),
 }
 
 MESSAGE_TYPES: tuple[type, ...] = tuple(_BY_TYPE)

@@ -22,6 +22,7 @@ __all__ = [
     "camera",
     "cameras_all",
     "channel_for",
+    "command",
     "diagnostics",
     "episode",
     "health",
@@ -52,13 +53,19 @@ def _key(robot: str, *chunks: str) -> str:
 
 
 def state(robot: str) -> str:
-    """`RobotObservation` (ArmState + F_ext Wrench + GripperState), every control tick (1 kHz)."""
+    """`RobotObservation` (ArmState + F_ext Wrench + GripperState), at the controller's state
+    rate (250 Hz of backend time by default, up to every 1 kHz tick)."""
     return _key(robot, "state")
 
 
 def target(robot: str) -> str:
     """`ImpedanceTarget` from teleop or policy (50-72 Hz); the controller tracks the newest."""
     return _key(robot, "target")
+
+
+def command(robot: str) -> str:
+    """`CommandClaim`: a client claims or releases command of the robot (one commander at a time)."""
+    return _key(robot, "command")
 
 
 def camera(robot: str, name: str) -> str:
@@ -137,10 +144,11 @@ class Channel:
 # Why each QoS (docs/wire.md, "Channels"): the 1 kHz controller must never block on a slow
 # subscriber, so state drops rather than blocks (on loopback nothing is dropped: bench/transport.py);
 # targets are latest-wins (a lost one is superseded within 20 ms, and the watchdog covers gaps)
-# but go first; episode events are rare and must arrive, so they block.
+# but go first; episode events and command claims are rare and must arrive, so they block.
 CHANNELS: dict[str, Channel] = {
     "state": Channel("state", "RobotObservation", QoS("drop", "data_high")),
     "target": Channel("target", "ImpedanceTarget", QoS("drop", "real_time", express=True)),
+    "command": Channel("command", "CommandClaim", QoS("block", "interactive_high", express=True)),
     "camera": Channel("camera", "CameraFrame", QoS("drop", "data")),
     "episode": Channel("episode", "EpisodeEvent", QoS("block", "interactive_high", express=True)),
     "health": Channel("health", "Health", QoS("drop", "data_low")),

@@ -20,6 +20,8 @@ from impact_hal.transport.keys import validate_name
 from impact_hal.types import ArmState, GripperState, Wrench
 
 __all__ = [
+    "CommandClaim",
+    "CommandKind",
     "ControllerDiagnostics",
     "EpisodeEvent",
     "EpisodeKind",
@@ -108,18 +110,23 @@ class RobotObservation:
 
 
 class Fault(IntFlag):
-    """Controller fault bits (u32 on the wire). Any bit set means the controller is holding
-    the last safe pose at ``k_min`` or has stopped; NONE means it tracks the target."""
+    """Controller fault bits (u32 on the wire). A diagnostics message says whether the
+    controller holds in its own `holding` flag; the bits say why it holds, and a few report
+    a condition that is no hold (ENERGY_TANK, MULTIPLE_SOURCES, IGNORED_FIELDS: the arm
+    still tracks). NONE: tracking, nothing to report."""
 
     NONE = 0
-    TARGET_STALE = 1 << 0  # no target within the watchdog timeout
-    TARGET_INVALID = 1 << 1  # NaN / inf / undecodable target
-    TARGET_JUMP = 1 << 2  # target jumped beyond the configured limit
-    WORKSPACE = 1 << 3  # target outside the workspace box (clipped)
-    TORQUE_LIMIT = 1 << 4  # torque saturated at tau_max or rate-limited
-    ENERGY_TANK = 1 << 5  # passivity tank empty
+    TARGET_STALE = 1 << 0  # hold: no target within the watchdog timeout
+    TARGET_INVALID = 1 << 1  # hold: NaN / inf / malformed target
+    TARGET_JUMP = 1 << 2  # hold: target jumped beyond the configured limit from the last accepted one
+    WORKSPACE = 1 << 3  # hold: target outside the workspace box
+    TORQUE_LIMIT = 1 << 4  # hold: the computed torque was not finite
+    ENERGY_TANK = 1 << 5  # passivity tank empty (no hold)
     BACKEND = 1 << 6  # the backend reported an error
-    MULTIPLE_SOURCES = 1 << 7  # targets from more than one publisher
+    MULTIPLE_SOURCES = 1 << 7  # no hold: targets from a source that is not the commander were rejected
+    TARGET_LIMIT = 1 << 8  # hold: twist beyond the hard limit, or a full K / D not symmetric PSD
+    SPEED_REFLEX = 1 << 9  # hold: the TCP or a joint moved faster than the reflex limit
+    IGNORED_FIELDS = 1 << 10  # no hold: the last accepted target carried k_st / K the active law ignores
 
 
 FAULT_MASK = int(sum(int(f) for f in Fault))
@@ -249,3 +256,32 @@ class EpisodeEvent:
         object.__setattr__(self, "episode", int(e))
         _number(self, "stamp", self.stamp)
         _text(self, "task", self.task, 65535)
+
+
+class CommandKind(IntEnum):
+    """What a `CommandClaim` asks of the controller."""
+
+    CLAIM = 1  # make the sender the commander (granted unless another commander is active)
+    RELEASE = 2  # the sender stops commanding: the next source may take over at once
+
+
+@dataclass(frozen=True, slots=True)
+class CommandClaim:
+    """A client's claim or release of command on ``impact/<robot>/command`` (docs/wire.md,
+    "One commander"). The claimant is the header's ``source``: a client sends its claims with
+    the source id of its targets. `node` names the client for logs and health (may be empty)."""
+
+    kind: CommandKind
+    stamp: float = 0.0
+    node: str = ""
+
+    def __post_init__(self) -> None:
+        k = self.kind
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or int(k) not in set(CommandKind):
+            raise ValidationError(f"CommandClaim.kind: expected one of {[k.name for k in CommandKind]}, got {k!r}")
+        object.__setattr__(self, "kind", CommandKind(int(k)))
+        _number(self, "stamp", self.stamp)
+        if self.node:
+            validate_name(self.node, "CommandClaim.node")
+        else:
+            _text(self, "node", self.node, 0)

@@ -40,9 +40,21 @@ T = TypeVar("T")
 _MAX_SOURCES = 64  # publishers tracked per key for loss counting
 
 
+SEQ_WINDOW = 1 << 16  # the plausible jump of a publisher's seq; beyond it (either way): a resync
+RESYNC_AFTER = 4  # consecutive messages behind the last seq: the publisher restarted its count
+_U32 = 0xFFFFFFFF
+
+
 class KeyStats:
-    """Counters of one key: sent, received, accepted, dropped by reason, sequence gaps (lost),
-    out-of-order / duplicate, callback errors, and the publishers (sources) seen."""
+    """Counters of one key: sent, received, accepted, dropped by reason, and per publisher
+    (header ``source``) the sequence accounting: messages lost (gaps), reordered (late or
+    duplicate) and resyncs.
+
+    Sequence numbers are u32 and wrap (modular arithmetic). A jump of more than `SEQ_WINDOW`
+    ahead of or behind the last seq, forged or a restarted publisher, is not counted as lost:
+    it is a **resync** (the count restarts from it). `RESYNC_AFTER` messages in a row behind
+    the last seq (a forged seq within the window, then the genuine stream) resync too, so one
+    bad value costs a bounded count, never every later message."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -52,8 +64,10 @@ class KeyStats:
         self.dropped: dict[str, int] = {}
         self.lost = 0
         self.reordered = 0
+        self.resyncs = 0
         self.callback_errors = 0
         self._last_seq: dict[int, int] = {}
+        self._behind: dict[int, int] = {}  # consecutive messages behind the last seq, per source
 
     def drop(self, reason: str) -> int:
         with self._lock:
@@ -66,16 +80,28 @@ class KeyStats:
         with self._lock:
             self.received += 1
             self.accepted += 1
+            seq &= _U32
             last = self._last_seq.get(source)
             if last is not None:
-                delta = (seq - last) & 0xFFFFFFFF
-                if 0 < delta < 0x80000000:
+                delta = (seq - last) & _U32
+                if 0 < delta <= SEQ_WINDOW:  # ahead (across a wrap too): the gap was lost
                     self.lost += delta - 1
-                else:
+                    self._behind.pop(source, None)
+                elif delta == 0 or delta >= (1 << 32) - SEQ_WINDOW:  # a duplicate, or late within the window
                     self.reordered += 1
-                    return
+                    n = self._behind.get(source, 0) + 1
+                    if n < RESYNC_AFTER:
+                        self._behind[source] = n
+                        return
+                    self.resyncs += 1  # the stream continues behind: the last seq was the outlier
+                    self._behind.pop(source, None)
+                else:  # implausible jump: forged, or a publisher that restarted
+                    self.resyncs += 1
+                    self._behind.pop(source, None)
             elif len(self._last_seq) >= _MAX_SOURCES:
-                self._last_seq.pop(next(iter(self._last_seq)))
+                evicted = next(iter(self._last_seq))
+                self._last_seq.pop(evicted)
+                self._behind.pop(evicted, None)
             self._last_seq[source] = seq
 
     def callback_error(self) -> None:
@@ -104,6 +130,7 @@ class KeyStats:
                 "dropped": sum(self.dropped.values()),
                 "lost": self.lost,
                 "reordered": self.reordered,
+                "resyncs": self.resyncs,
                 "callback_errors": self.callback_errors,
             }
             out |= {f"dropped.{k}": v for k, v in self.dropped.items()}
@@ -146,11 +173,13 @@ class Latest(Generic[T]):
 class TypedPublisher(Generic[T]):
     """Publishes messages of one type on one key, with a random source id and a sequence number."""
 
-    def __init__(self, publisher: zenoh.Publisher, key: str, message_type: type[T], stats: KeyStats) -> None:
+    def __init__(
+        self, publisher: zenoh.Publisher, key: str, message_type: type[T], stats: KeyStats, source: int | None = None
+    ) -> None:
         self._pub = publisher
         self.key = key
         self.message_type = message_type
-        self.source = random.getrandbits(32) | 1
+        self.source = random.getrandbits(32) | 1 if source is None else int(source) & _U32
         self._seq = itertools.count()
         self._stats = stats
 
@@ -305,8 +334,12 @@ class Node:
                 st = self._stats[key] = KeyStats()
             return st
 
-    def publisher(self, key: str, message_type: type[T], *, qos: QoS | None = None) -> TypedPublisher[T]:
-        """Declare a typed publisher; QoS defaults to the channel's (`keys.CHANNELS`)."""
+    def publisher(
+        self, key: str, message_type: type[T], *, qos: QoS | None = None, source: int | None = None
+    ) -> TypedPublisher[T]:
+        """Declare a typed publisher; QoS defaults to the channel's (`keys.CHANNELS`). `source`:
+        the header source id to send with (default: a new random one); a client's command claims
+        use the source of its targets, since the controller names its commander by source."""
         type_id_of(message_type)  # rejects non-wire types early
         if qos is None:
             ch = channel_for(key)
@@ -315,7 +348,7 @@ class Node:
             pub = self.session.declare_publisher(key, **_zenoh_qos(qos))
         except Exception as exc:
             raise TransportError(f"cannot declare a publisher on {key!r}: {exc}") from exc
-        typed = TypedPublisher(pub, key, message_type, self.stats(key))
+        typed = TypedPublisher(pub, key, message_type, self.stats(key), source)
         with self._lock:
             self._publishers.append(typed)
         return typed
