@@ -222,3 +222,24 @@ def test_up_has_help(capsys: pytest.CaptureFixture[str]) -> None:
         build_parser().parse_args(["up", "--help"])
     assert exc.value.code == 0
     assert "usage: impact up" in capsys.readouterr().out
+
+
+def test_graph_transport_security_reaches_every_node(tmp_path: Path) -> None:
+    """`[graph.transport]` security keys are handed to the children, never silently dropped."""
+    from impact_hal.nodes.graph import transport_env
+    from impact_hal.transport.session import ENV_SECURITY, TransportConfig
+
+    users = tmp_path / "users.txt"
+    users.write_text("teleop:s3cret-Pass\n")
+    users.chmod(0o600)
+    pw = tmp_path / "teleop.pw"
+    pw.write_text("s3cret-Pass\n")
+    pw.chmod(0o600)
+    auth = {"user": "teleop", "password_file": str(pw), "dictionary_file": str(users)}
+    spec = parse_graph(
+        {"graph": {"transport": {"auth": auth, "commanders": ["user:teleop"]}}, "node": [{"name": "a", "module": "m"}]}
+    )
+    env = transport_env(spec.transport)
+    assert ENV_SECURITY in env and "s3cret-Pass" not in env[ENV_SECURITY]  # the file's path, never the password
+    assert TransportConfig().with_env(env) == spec.transport
+    assert ENV_SECURITY not in transport_env(parse_graph({"node": [{"name": "a", "module": "m"}]}).transport)

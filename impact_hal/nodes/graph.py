@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import json
 import os
 import signal
 import subprocess
@@ -52,7 +53,7 @@ from impact_hal.config import read_toml
 from impact_hal.console import run_command
 from impact_hal.errors import ConfigError
 from impact_hal.transport.keys import validate_name
-from impact_hal.transport.session import ENV_CONNECT, ENV_LISTEN, ENV_MODE, ENV_PORT, TransportConfig
+from impact_hal.transport.session import ENV_CONNECT, ENV_LISTEN, ENV_MODE, ENV_PORT, ENV_SECURITY, TransportConfig
 
 __all__ = ["Graph", "GraphSpec", "NodeSpec", "load_graph", "run_up"]
 
@@ -182,6 +183,8 @@ def transport_env(cfg: TransportConfig) -> dict[str, str]:
         env[ENV_CONNECT] = ",".join(cfg.connect)
     if cfg.listen:
         env[ENV_LISTEN] = ",".join(cfg.listen)
+    if cfg.secured:  # TLS, auth and the commanders' access control travel too, or a node would run open
+        env[ENV_SECURITY] = json.dumps(cfg.security_table())
     return env
 
 

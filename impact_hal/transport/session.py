@@ -17,6 +17,9 @@ the well-known rendezvous port ``tcp/127.0.0.1:7450``, and every node connects t
 machines, add router endpoints with ``connect`` (peer mode keeps the local mesh) or use
 ``mode = "client"`` to talk only through the routers. The same settings come from the
 ``[transport]`` TOML table, command-line flags, or ``IMPACT_ZENOH_*`` environment variables.
+
+Across hosts, ``tls``, ``auth`` and ``commanders`` secure the wire (`impact_hal.transport.security`,
+docs/real_robot.md): none of them is set by default, and without them nothing above changes.
 """
 
 from __future__ import annotations
@@ -32,12 +35,14 @@ from typing import TYPE_CHECKING, Any
 
 from impact_hal.errors import ConfigError
 from impact_hal.transport.errors import TransportError
+from impact_hal.transport.security import AuthConfig, TlsConfig, access_control, check_security, parse_commanders
 
 if TYPE_CHECKING:
     import zenoh
 
 __all__ = [
     "DEFAULT_PORT",
+    "TRANSPORT_KEYS",
     "TransportConfig",
     "add_transport_arguments",
     "free_port",
@@ -47,12 +52,26 @@ __all__ = [
 
 DEFAULT_PORT = 7450
 MODES = ("peer", "client")
-ENV_MODE, ENV_PORT, ENV_CONNECT, ENV_LISTEN = (
+ENV_MODE, ENV_PORT, ENV_CONNECT, ENV_LISTEN, ENV_SECURITY = (
     "IMPACT_ZENOH_MODE",
     "IMPACT_ZENOH_PORT",
     "IMPACT_ZENOH_CONNECT",
     "IMPACT_ZENOH_LISTEN",
+    "IMPACT_ZENOH_SECURITY",  # JSON of the tls / auth / commanders / trust_loopback keys (file paths, no secret)
 )
+TRANSPORT_KEYS = (
+    "mode",
+    "port",
+    "connect",
+    "listen",
+    "multicast",
+    "zenoh",
+    "tls",
+    "auth",
+    "commanders",
+    "trust_loopback",
+)
+SECURITY_KEYS = ("tls", "auth", "commanders", "trust_loopback")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
 _RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
 # Zenoh's tx queues hold 2 batches per priority; with congestion "drop" a publisher whose queue
@@ -71,6 +90,12 @@ class TransportConfig:
     (``tcp/10.0.0.2:7447``); `listen` adds listen endpoints (``tcp/0.0.0.0:7450`` to accept
     peers from other hosts); `multicast` enables UDP multicast scouting on the LAN; `extra`
     sets raw Zenoh config keys last (e.g. ``{"transport/shared_memory/enabled": True}``).
+
+    Security (all off by default; `impact_hal.transport.security`): `tls` (PEM files, mutual
+    TLS), `auth` (user/password files), `commanders` (``"cn:<CN>"`` / ``"user:<name>"``: the only
+    peers whose put on ``impact/*/target`` and ``impact/*/command`` this session accepts; None =
+    no access control), `trust_loopback` (plain TCP on the loopback interface, i.e. this host's
+    own nodes, counts as a commander).
     """
 
     mode: str = "peer"
@@ -79,6 +104,10 @@ class TransportConfig:
     listen: tuple[str, ...] = ()
     multicast: bool = False
     extra: Mapping[str, Any] = field(default_factory=dict)
+    tls: TlsConfig | None = None
+    auth: AuthConfig | None = None
+    commanders: tuple[str, ...] | None = None
+    trust_loopback: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -100,6 +129,20 @@ class TransportConfig:
             raise ConfigError("transport: client mode needs `connect` endpoints (routers) or a rendezvous `port`")
         if self.mode == "peer" and self.port == 0 and not (self.connect or self.listen or self.multicast):
             raise ConfigError("transport: with port = 0 give `connect`, `listen` or `multicast = true`")
+        if self.tls is not None and not isinstance(self.tls, TlsConfig):
+            raise ConfigError(f"transport.tls must be a TlsConfig, got {type(self.tls).__name__}")
+        if self.auth is not None and not isinstance(self.auth, AuthConfig):
+            raise ConfigError(f"transport.auth must be an AuthConfig, got {type(self.auth).__name__}")
+        if self.commanders is not None:
+            object.__setattr__(self, "commanders", parse_commanders(self.commanders))
+        if not isinstance(self.trust_loopback, bool):
+            raise ConfigError(f"transport.trust_loopback must be true or false, got {self.trust_loopback!r}")
+        check_security(self.mode, (*self.connect, *self.listen), self.tls, self.auth, self.commanders)
+
+    @property
+    def secured(self) -> bool:
+        """Whether any of `tls`, `auth`, `commanders` is set."""
+        return self.tls is not None or self.auth is not None or self.commanders is not None
 
     @property
     def rendezvous(self) -> str | None:
@@ -133,47 +176,82 @@ class TransportConfig:
                 "listen/endpoints": list(self.listen),
                 "connect/endpoints": list(self.connect) or rv,
             }
+        if self.tls is not None:
+            out |= self.tls.settings()
+        if self.auth is not None:
+            out |= self.auth.settings()
+        if self.commanders is not None:
+            out["access_control"] = access_control(self.commanders, self.trust_loopback)
         out |= dict(self.extra)
         return out
 
     def to_zenoh(self) -> zenoh.Config:
-        """A `zenoh.Config` with `settings()` applied over Zenoh's defaults."""
+        """A `zenoh.Config` with `settings()` applied over Zenoh's defaults, plus the password
+        (read from its file now: it is never part of `settings()`)."""
         import zenoh
 
         cfg = zenoh.Config()
-        for key, value in self.settings().items():
+        items = self.settings()
+        if self.auth is not None and self.auth.user is not None:
+            items["transport/auth/usrpwd/password"] = self.auth.password()
+        for key, value in items.items():
             try:
                 cfg.insert_json5(key, json.dumps(value))
             except Exception as exc:  # zenoh raises ZError for unknown keys / bad values
-                raise ConfigError(f"transport: zenoh rejected {key} = {value!r}: {exc}") from None
+                shown = "***" if key.endswith("/password") else repr(value)
+                raise ConfigError(f"transport: zenoh rejected {key} = {shown}: {exc}") from None
         return cfg
 
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any], where: str = "[transport]") -> TransportConfig:
-        """From a TOML table: ``mode``, ``port``, ``connect``, ``listen``, ``multicast``, ``zenoh``."""
+        """From a TOML table: ``mode``, ``port``, ``connect``, ``listen``, ``multicast``, ``zenoh``,
+        and the security keys ``tls``, ``auth``, ``commanders``, ``trust_loopback``."""
         if not isinstance(table, Mapping):
             raise ConfigError(f"{where} must be a table")
-        valid = {"mode", "port", "connect", "listen", "multicast", "zenoh"}
-        unknown = sorted(set(table) - valid)
+        unknown = sorted(set(table) - set(TRANSPORT_KEYS))
         if unknown:
-            raise ConfigError(f"unknown key(s) {unknown} in {where}; valid keys: {sorted(valid)}")
-        kw = {k: v for k, v in table.items() if k != "zenoh"}
-        for k in ("connect", "listen"):
-            if k in kw:
-                kw[k] = (kw[k],) if isinstance(kw[k], str) else tuple(kw[k])
-        if "zenoh" in table:
-            if not isinstance(table["zenoh"], Mapping):
-                raise ConfigError(f"{where}.zenoh must be a table of raw zenoh config keys")
-            kw["extra"] = dict(table["zenoh"])
+            raise ConfigError(f"unknown key(s) {unknown} in {where}; valid keys: {sorted(TRANSPORT_KEYS)}")
         try:
-            return cls(**kw)
+            kw = {k: v for k, v in table.items() if k not in ("zenoh", *SECURITY_KEYS)}
+            for k in ("connect", "listen"):
+                if k in kw:
+                    kw[k] = (kw[k],) if isinstance(kw[k], str) else tuple(kw[k])
+            if "zenoh" in table:
+                if not isinstance(table["zenoh"], Mapping):
+                    raise ConfigError("`zenoh` must be a table of raw zenoh config keys")
+                kw["extra"] = dict(table["zenoh"])
+            return cls(**kw, **_security_kwargs(table))
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None
 
+    def security_table(self) -> dict[str, Any]:
+        """The security keys as a ``[transport]`` table (absolute file paths, no secret): what
+        `with_env` reads from ``IMPACT_ZENOH_SECURITY``, so a graph hands them to its nodes."""
+        out: dict[str, Any] = {}
+        if self.tls is not None:
+            out["tls"] = self.tls.to_mapping()
+        if self.auth is not None:
+            out["auth"] = self.auth.to_mapping()
+        if self.commanders is not None:
+            out |= {"commanders": list(self.commanders), "trust_loopback": self.trust_loopback}
+        return out
+
     def with_env(self, environ: Mapping[str, str] | None = None) -> TransportConfig:
-        """Apply ``IMPACT_ZENOH_MODE / _PORT / _CONNECT / _LISTEN`` (comma-separated) overrides."""
+        """Apply ``IMPACT_ZENOH_MODE / _PORT / _CONNECT / _LISTEN`` (comma-separated) overrides, and
+        ``IMPACT_ZENOH_SECURITY`` (JSON of `security_table`), which replaces all security keys."""
         env = os.environ if environ is None else environ
         kw: dict[str, Any] = {}
+        if env.get(ENV_SECURITY):
+            try:
+                table = json.loads(env[ENV_SECURITY])
+            except ValueError:
+                raise ConfigError(f"{ENV_SECURITY} must be a JSON object, got {env[ENV_SECURITY]!r}") from None
+            if not isinstance(table, dict) or set(table) - set(SECURITY_KEYS):
+                raise ConfigError(f"{ENV_SECURITY} must be a JSON object with keys from {list(SECURITY_KEYS)}")
+            try:
+                kw |= {"tls": None, "auth": None, "commanders": None, "trust_loopback": True} | _security_kwargs(table)
+            except ConfigError as exc:
+                raise ConfigError(f"{ENV_SECURITY}: {exc}") from None
         if env.get(ENV_MODE):
             kw["mode"] = env[ENV_MODE]
         if env.get(ENV_PORT):
@@ -185,6 +263,22 @@ class TransportConfig:
             if env.get(var):
                 kw[key] = tuple(e.strip() for e in env[var].split(",") if e.strip())
         return replace(self, **kw) if kw else self
+
+
+def _security_kwargs(table: Mapping[str, Any]) -> dict[str, Any]:
+    """`TransportConfig` keyword arguments from a table's ``tls``, ``auth``, ``commanders``, ``trust_loopback``."""
+    kw: dict[str, Any] = {}
+    if "tls" in table:
+        kw["tls"] = TlsConfig.from_mapping(table["tls"])
+    if "auth" in table:
+        kw["auth"] = AuthConfig.from_mapping(table["auth"])
+    if "commanders" in table:
+        kw["commanders"] = parse_commanders(table["commanders"])
+    if "trust_loopback" in table:
+        if "commanders" not in table:
+            raise ConfigError("`trust_loopback` only applies with `commanders`")
+        kw["trust_loopback"] = table["trust_loopback"]
+    return kw
 
 
 def add_transport_arguments(parser: argparse.ArgumentParser) -> None:
