@@ -9,11 +9,11 @@ STAMP   := $(VENV)/.installed-stamp
 LOCK    := requirements.lock
 PIP_VERSION := 26.3.1
 PIP_TOOLS_VERSION := 7.7.0
-PYTEST_ARGS := -n 2 --dist loadfile -q -p no:cacheprovider
+PYTEST_ARGS := -n 2 --dist loadfile -q -p no:cacheprovider -m "not soak"
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test lint bench clean lock test-latest test-oldest mutation
+.PHONY: setup demo test lint bench clean lock test-latest test-oldest mutation soak
 
 $(STAMP): pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
@@ -71,6 +71,11 @@ test-oldest:
 # (slow, tens of minutes; not part of `make test`; README "Development").
 mutation: $(STAMP)
 	NUMBA_DISABLE_JIT=1 $(PY) tools/mutation.py --sample 150 --seed 21
+
+# The long fuzz soaks (codec: 3000 hypothesis examples and 100k mutated messages; controller:
+# 100 target sequences on the mock, 50 on MuJoCo); `IMPACT_FUZZ_SOAK=N` sets the example count.
+soak: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider -m soak tests/test_fuzz_codec.py tests/test_fuzz_controller.py
 
 clean:
 	rm -rf $(VENV) .venv-lock .venv-latest .venv-oldest out .pytest_cache

@@ -89,7 +89,12 @@ def _load_bench(name: str) -> ModuleType:
     if spec is None or spec.loader is None:
         raise ImpactError(f"cannot load benchmark {path}")
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    sys.modules[spec.name] = module  # as an import would: dataclasses resolve their module's annotations there
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        sys.modules.pop(spec.name, None)
+        raise
     return module
 
 
