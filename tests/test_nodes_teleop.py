@@ -92,11 +92,11 @@ def test_task_operator_runs_remotely_from_the_state_stream() -> None:
     op.close()
 
 
-def _diag(holding: bool, rejection: str, tank: float | None = None) -> ControlDiagnostics:
+def _diag(holding: bool, rejection: str, tank: float | None = None, ignored: bool = False) -> ControlDiagnostics:
     e = np.zeros(6)
     return ControlDiagnostics(
         0.0, "adaptive", 200.0, np.eye(6), np.eye(6), np.eye(3), e, e, np.zeros(7), 0.0, holding, rejection,
-        SafetyCounters(), tank,
+        SafetyCounters(), tank, ignored_fields=ignored,
     )  # fmt: skip
 
 
@@ -109,6 +109,19 @@ def test_fault_bits() -> None:
     assert faults_of(_diag(True, "NONFINITE")) == Fault.TARGET_INVALID
     assert faults_of(_diag(True, "WORKSPACE"), sources=2) == Fault.WORKSPACE | Fault.MULTIPLE_SOURCES
     assert faults_of(_diag(False, "STALE", tank=0.0)) == Fault.ENERGY_TANK  # the last rejection is history
+    assert faults_of(_diag(True, "TWIST")) == faults_of(_diag(True, "STIFFNESS")) == Fault.TARGET_LIMIT
+    assert faults_of(_diag(True, "SPEED")) == faults_of(_diag(True, "JOINT_SPEED")) == Fault.SPEED_REFLEX
+    assert faults_of(_diag(False, "NONE", ignored=True)) == Fault.IGNORED_FIELDS  # flagged, no hold
+
+
+def test_every_rejection_has_a_fault_bit_and_every_counter_is_exported() -> None:
+    from impact_hal.control.safety import Rejection
+    from impact_hal.nodes.common import HOLD_FAULTS
+    from impact_hal.nodes.controller import REJECTION_FAULTS
+
+    assert set(REJECTION_FAULTS) == {r.name for r in Rejection if r != Rejection.NONE}
+    assert set(REJECTION_FAULTS.values()) <= set(HOLD_FAULTS)  # a client can say why it holds
+    assert len({int(f) for f in Fault if f}) == len([f for f in Fault if f]) == 11
 
 
 def test_camera_schedule_staggers_and_skips() -> None:
@@ -226,3 +239,87 @@ def test_device_operators_are_registered(monkeypatch: pytest.MonkeyPatch) -> Non
     assert not any(s.done for s in steps)  # a person's session: episodes until the node is stopped
     op.close()
     assert not op.device.is_connected
+
+
+class _StallingHand(TeleopDevice):
+    """A hand pushing along +x at 0.1 m/s with the clutch held; its samples stop for `stall` s
+    of the controller's time (the hand moving on meanwhile), then come back."""
+
+    backend = "test"
+
+    def __init__(self, clock: list[float], stall_from: float, stall: float) -> None:
+        super().__init__()
+        self.clock = clock
+        self.stall_from = stall_from
+        self.stall = stall
+
+    def _read(self) -> TeleopSample | None:
+        t = self.clock[0]
+        if self.stall_from <= t < self.stall_from + self.stall:
+            return None
+        return TeleopSample(Pose([0.1 * t, 0.0, 0.0]), clutch=True, trigger=0.0, stamp=t)
+
+
+@pytest.mark.parametrize("follows_rule", [True, False])
+def test_teleop_resumes_after_a_stall_by_re_anchoring_its_clutch(
+    follows_rule: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A 2 s stall while the hand moves on 20 cm: the controller holds (stale), the hand's next
+    target is far beyond the jump limit of the held pose. The teleop node sees the hold on the
+    diagnostics stream and re-anchors its clutch on the TCP: tracking resumes. A client that does
+    not follow the rule is rejected (JUMP) on every target and keeps holding."""
+    pytest.importorskip("zenoh")
+    import dataclasses as dc
+
+    from impact_hal.config import ImpactConfig
+    from impact_hal.nodes.controller import ControllerNode, ControllerOptions
+    from impact_hal.nodes.teleop import TeleopNode
+    from impact_hal.teleop.clutch import ClutchConfig
+    from impact_hal.transport.session import TransportConfig, free_port
+
+    robot = "resumebot"
+    transport = TransportConfig(port=free_port())
+    config = dc.replace(ImpactConfig(robot=robot), cameras=())
+    # a 0.3 s watchdog: the test runs the controller's clock, and a loaded machine's delays between a
+    # target's arrival and its pick count against its age (it is restamped with its arrival)
+    options = ControllerOptions(camera_fps=0.0, progress=0.0, target_timeout=0.3)
+    ctrl = ControllerNode(config, options, transport=transport)
+    clock = [0.0]
+    hand = _StallingHand(clock, stall_from=0.5, stall=2.0)
+    op = ClutchOperator(hand, ClutchMapper(ClutchConfig(max_step=0.5)), task="push", episodes=0)
+    tel = TeleopNode(op, robot, transport=transport)
+    if not follows_rule:
+        monkeypatch.setattr(tel, "reanchor", lambda tcp: False)
+    try:
+        assert wait_for(lambda: tel._target_pub.matched() and ctrl._diag_pub.matched(), 10.0)
+        ctrl.tick()
+        t0 = ctrl.now()
+        holding_at: list[float] = []
+        for _ in range(200):  # 4 s at 50 Hz: the teleop answers each state, the controller runs 20 ticks
+            clock[0] = ctrl.now() - t0
+            obs = RobotObservation(ctrl.loop.last_state, Wrench(stamp=clock[0]), None)  # type: ignore[arg-type]
+            n = ctrl.inbox.latest.n if ctrl.inbox.latest else 0
+            sent = tel.targets
+            tel._step(obs)
+            if tel.targets > sent:
+                assert wait_for(lambda n=n: ctrl.inbox.latest is not None and ctrl.inbox.latest.n > n, 3.0)
+            for _ in range(20):
+                ctrl.tick()
+            time.sleep(0.002)  # diagnostics reach the teleop node
+            if ctrl.controller.holding:
+                holding_at.append(clock[0])
+            if 2.0 <= clock[0] < 2.02:
+                held_x = float(ctrl.loop.last_state.tcp_pose.position[0])  # type: ignore[union-attr]
+        jumps = ctrl.controller.counters.target_jump
+        assert {round(t, 2) for t in holding_at} >= {0.9, 1.5, 2.4}  # stale 0.3 s after the stall began
+        if follows_rule:
+            assert not ctrl.controller.holding and tel.reanchors >= 1 and tel.holds.holds >= 1
+            assert jumps <= 2 and not [t for t in holding_at if 2.7 < t < 3.5], (holding_at, jumps)  # resumed
+            x = float(ctrl.loop.last_state.tcp_pose.position[0])  # type: ignore[union-attr]
+            assert x - held_x > 0.05, (x, held_x)  # then followed the hand (0.1 m/s for ~1.4 s) from the held pose
+        else:
+            assert ctrl.controller.holding and jumps > 50  # every target after the stall rejected
+    finally:
+        tel.close()
+        ctrl.on_stop()
+        ctrl.close()

@@ -31,6 +31,7 @@ from impact_hal.errors import ConfigError
 from impact_hal.interfaces import TeleopDevice
 from impact_hal.scene import Scene, build_scene
 from impact_hal.teleop.clutch import OPENXR_TO_ROBOT, ClutchConfig, ClutchMapper, EpisodeOutcome
+from impact_hal.teleop.keymap import GripperContinuity
 from impact_hal.transport.messages import EpisodeKind, RobotObservation
 from impact_hal.types import GripperState, ImpedanceTarget
 
@@ -151,7 +152,9 @@ _OUTCOME_KIND = {EpisodeOutcome.RETAIN: EpisodeKind.RETAIN, EpisodeOutcome.DISCA
 
 class ClutchOperator:
     """A `TeleopDevice` through a `ClutchMapper`: START when the clutch first engages in an
-    episode, RETAIN / DISCARD on the device's buttons; done after `episodes` episodes (0: never)."""
+    episode, RETAIN / DISCARD on the device's buttons; done after `episodes` episodes (0: never).
+    A device with `GripperContinuity` starts its gripper command from the first state's measured
+    width, so a restarted node never opens a held gripper."""
 
     def __init__(
         self,
@@ -168,11 +171,16 @@ class ClutchOperator:
         self.view = view
         self._open = False
         self._ended = 0
+        self._seeded = False
         device.connect()
 
     def step(self, obs: RobotObservation) -> OperatorStep:
         if self.view is not None:
             self.view.obs = obs
+        if not self._seeded:
+            self._seeded = True
+            if isinstance(self.device, GripperContinuity) and obs.gripper is not None:
+                self.device.start_gripper_at(obs.gripper.width, self.mapper.config.max_width)
         sample = self.device.read()
         if sample is None:
             return OperatorStep(None)

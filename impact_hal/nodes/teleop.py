@@ -19,6 +19,21 @@ engaged) re-sends its last target at rest, or before the first one the pose the 
 when the node started. Without it such steps send nothing, so the controller's watchdog still
 sees a device that stopped producing samples. Episode events (`EpisodeEvent` START / RETAIN /
 DISCARD on ``episode``) come from the operator; when it finishes, the node exits 0.
+
+With a person's device (``keyboard``, ``spacemouse``) the node draws the teleop screen
+(`impact_hal.teleop.tui`): the key map, clutch, gripper, episode, the controller's holds (from
+``diagnostics`` and ``health``), k_st and |F|; without a TTY it logs one line per change instead
+(``--screen off``: neither).
+
+Command: the node claims command of the robot (`CommandClaim` on ``command``, with its targets'
+source id) before its first target, keeps the claim alive on steps without a target, and
+releases it when it stops (docs/wire.md, "One commander").
+
+Holds: on a hold edge seen on ``diagnostics`` the node logs one line with the reason and the
+resume rule, and re-anchors a clutch operator's mapping on the current TCP (`ClutchMapper.reset`:
+the next engaged sample anchors on the measured TCP), so its next target is within the jump
+limit of the held pose and the controller resumes; a re-anchor repeats every `REANCHOR_S` while
+the hold lasts. The standing target of ``--lockstep`` becomes the TCP too.
 """
 
 from __future__ import annotations
@@ -32,10 +47,20 @@ import time
 from typing import TYPE_CHECKING
 
 from impact_hal.errors import ConfigError
-from impact_hal.nodes.common import node_parser, node_transport, run_node
-from impact_hal.nodes.operators import Operator, OperatorStep, make_operator, operator_names
+from impact_hal.nodes.common import HoldWatch, describe_hold, node_parser, node_transport, run_node
+from impact_hal.nodes.operators import ClutchOperator, Operator, OperatorStep, make_operator, operator_names
+from impact_hal.nodes.teleop_screen import ScreenDevice, StatusTracker, TeleopTUI, keys_help
 from impact_hal.transport import keys
-from impact_hal.transport.messages import EpisodeEvent, EpisodeKind, RobotObservation, Status
+from impact_hal.transport.messages import (
+    CommandClaim,
+    CommandKind,
+    ControllerDiagnostics,
+    EpisodeEvent,
+    EpisodeKind,
+    Health,
+    RobotObservation,
+    Status,
+)
 from impact_hal.transport.node import Node
 from impact_hal.types import ImpedanceTarget, Pose, Twist
 
@@ -50,6 +75,7 @@ log = logging.getLogger(__name__)
 PACES = ("state", "wall")
 MIN_RATE, MAX_RATE = 1.0, 1000.0
 FLUSH_S = 0.3  # s to let the last episode event leave before closing the session
+REANCHOR_S = 0.5  # s of backend time between two re-anchors while the controller keeps holding
 
 
 class TeleopNode(Node):
@@ -68,6 +94,7 @@ class TeleopNode(Node):
         episode: int = 0,
         transport: TransportConfig | None = None,
         handle_signals: bool = False,
+        screen: bool = True,
     ) -> None:
         if pace not in PACES:
             raise ConfigError(f"pace must be one of {list(PACES)}, got {pace!r}")
@@ -90,17 +117,40 @@ class TeleopNode(Node):
         self._hold_pose: Pose | None = None  # the TCP when the node started (every_step, before a target)
         self._last_target: ImpedanceTarget | None = None
         self._open = False
+        self.holds = HoldWatch()
+        self.reanchors = 0
+        self._reanchor_at = float("inf")  # backend time of the next re-anchor while still holding
+        self._claimed = False
+        # the teleop screen, for a person's device only (a scripted operator has nobody to show it to)
+        device = getattr(operator, "device", None)
+        self._tracker: StatusTracker | None = None
+        self._tui: TeleopTUI | None = None
+        if screen and isinstance(device, ScreenDevice):
+            self._tracker = StatusTracker(device)
+            self._tracker.start_episode_at(self.episode)
+            self._tui = TeleopTUI(device.bindings())
         self.subscribe(keys.state(robot), RobotObservation, self._on_state)
+        self.subscribe(keys.diagnostics(robot), ControllerDiagnostics, self._on_diagnostics)
+        if self._tracker is not None:
+            self.subscribe(keys.health(robot), Health, self._tracker.on_health)
         self._target_pub = self.publisher(keys.target(robot), ImpedanceTarget)
+        self._command_pub = self.publisher(keys.command(robot), CommandClaim, source=self._target_pub.source)
         self._episode_pub = self.publisher(keys.episode(robot), EpisodeEvent)
 
     def _on_state(self, obs: RobotObservation) -> None:
         self._obs = obs
         self._obs_event.set()
 
+    def _on_diagnostics(self, diag: ControllerDiagnostics) -> None:
+        self.holds.on_diagnostics(diag)
+        if self._tracker is not None:
+            self._tracker.on_diagnostics(diag)
+
     # ------------------------------------------------------------------ loop
 
     def spin(self) -> None:
+        if self._tui is not None:
+            self._tui.start()
         if self.pace == "state":
             self._spin_state()
         else:
@@ -138,8 +188,14 @@ class TeleopNode(Node):
         if self._t_first is None:
             self._t_first = obs.stamp
             self._hold_pose = obs.arm.tcp_pose
+        if not self._claimed:
+            self._claim(CommandKind.CLAIM, obs.stamp)
+        self._on_hold(obs)
         out = self.operator.step(obs)
         self.steps += 1
+        if self._tracker is not None:
+            self._tracker.on_observation(obs)
+            self._tracker.on_target(out.target)
         if self.max_seconds and obs.stamp - self._t_first >= self.max_seconds and not out.done:
             out = OperatorStep(out.target, EpisodeKind.RETAIN if self._open else None, done=True)
         target = out.target if out.target is not None or not self.every_step else self._standing_target()
@@ -150,6 +206,8 @@ class TeleopNode(Node):
             if out.target is not None:
                 self._last_target = target
             self.targets += 1
+        else:
+            self._claim(CommandKind.CLAIM, obs.stamp)  # nothing to send: keep command
         if out.event is not None:
             self._publish_event(out.event, obs.stamp)
         if out.done:
@@ -157,6 +215,46 @@ class TeleopNode(Node):
                 self._publish_event(EpisodeKind.RETAIN, obs.stamp)
             self.finished = True
             log.info("%s: operator finished after %d steps (t=%.3f s)", self.name, self.steps, obs.stamp)
+        if self._tui is not None and self._tracker is not None:
+            self._tui.show(self._tracker.snapshot())  # a reference swap: the screen never delays a step
+
+    def _claim(self, kind: CommandKind, stamp: float) -> None:
+        self._command_pub.put(CommandClaim(kind, stamp, self.name))
+        self._claimed = kind == CommandKind.CLAIM
+
+    def _on_hold(self, obs: RobotObservation) -> None:
+        """React to the controller's hold (module docstring): log an edge, re-anchor."""
+        edge = self.holds.take()
+        if edge is not None:
+            self._reanchor_at = -float("inf")
+        if not self.holds.holding:
+            self._reanchor_at = float("inf")
+            return
+        if obs.stamp < self._reanchor_at:
+            return
+        self._reanchor_at = obs.stamp + REANCHOR_S
+        done = self.reanchor(obs.arm.tcp_pose)
+        if edge is not None:
+            what = (
+                "re-anchored the clutch on the TCP: carry on"
+                if done
+                else "this operator has no clutch to re-anchor: its targets must come back within the jump limit"
+            )
+            log.warning("%s: %s. %s", self.name, describe_hold(edge), what)
+
+    def reanchor(self, tcp: Pose) -> bool:
+        """Re-anchor a clutch operator on `tcp` (`ClutchMapper.reanchor`): its next engaged sample
+        anchors on the measured TCP. The standing target (``--lockstep``)
+        becomes `tcp` at rest. False when the operator has no clutch."""
+        last = self._last_target
+        self._last_target = (
+            ImpedanceTarget(tcp, 0.0) if last is None else dataclasses.replace(last, pose=tcp, twist=Twist())
+        )
+        if not isinstance(self.operator, ClutchOperator):
+            return False
+        self.operator.mapper.reanchor(tcp)
+        self.reanchors += 1
+        return True
 
     def _standing_target(self) -> ImpedanceTarget:
         """What `every_step` sends when the operator has nothing new: its last target at rest (zero
@@ -172,6 +270,8 @@ class TeleopNode(Node):
             return
         self._episode_pub.put(EpisodeEvent(kind, self.episode, stamp, self.operator.task))
         log.info("%s: episode %d %s at t=%.3f s", self.name, self.episode, kind.name, stamp)
+        if self._tracker is not None:
+            self._tracker.on_episode(kind, self.episode, stamp)
         if kind == EpisodeKind.START:
             self._open = True
         else:
@@ -191,9 +291,14 @@ class TeleopNode(Node):
     def counters(self) -> dict[str, int]:
         out = super().counters()
         out |= {"operator.steps": self.steps, "operator.targets": self.targets, "episode.index": self.episode}
+        out |= {"controller.holds": self.holds.holds, "operator.reanchors": self.reanchors}
         return {k: v for k, v in out.items() if v}
 
     def on_stop(self) -> None:
+        if self._tui is not None:
+            self._tui.close()
+        if self._claimed:
+            self._claim(CommandKind.RELEASE, 0.0)
         self.operator.close()
 
 
@@ -202,6 +307,8 @@ class TeleopNode(Node):
 
 def build_parser() -> argparse.ArgumentParser:
     p = node_parser("teleop", __doc__)
+    p.epilog = "keys of the person's devices:\n\n" + keys_help()
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.add_argument(
         "--operator", default="demo", help=f"operator: {', '.join(operator_names())}, or module:factory (default demo)"
     )
@@ -215,6 +322,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="scene and operator seed (default: the config's)")
     p.add_argument("--max-seconds", type=float, default=0.0, help="end the episode after this backend time (0: never)")
     p.add_argument("--episode", type=int, default=0, help="index of the first episode")
+    p.add_argument(
+        "--screen",
+        choices=("auto", "off"),
+        default="auto",
+        help="the teleop screen for keyboard / spacemouse: a panel on a TTY, change lines otherwise (default auto)",
+    )
     return p
 
 
@@ -232,6 +345,7 @@ def _build(args: argparse.Namespace, config: ImpactConfig) -> TeleopNode:
         episode=args.episode,
         transport=node_transport(config, args),
         handle_signals=True,
+        screen=args.screen != "off",
     )
 
 

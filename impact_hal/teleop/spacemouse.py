@@ -9,7 +9,11 @@ angular_speed`` about its x, y, z axes; `axis_signs` flips any of the six.
 Buttons (indices into the state's button list): a short press of `clutch_button` toggles
 the clutch, of `gripper_button` toggles the gripper (trigger 0 <-> 1); holding either for
 `long_press` seconds ends the episode instead: the clutch button retains, the gripper button
-discards. That covers the two-button models; larger ones can map more in `SpaceMouseConfig`.
+discards, and the clutch is released (the next episode starts when the operator engages again).
+That covers the two-button models; larger ones can map more in `SpaceMouseConfig`.
+
+`start_gripper_at(width, max_width)` starts the gripper command from a measured width, so a
+restarted node keeps a held object (`keymap.GripperContinuity`).
 """
 
 from __future__ import annotations
@@ -24,9 +28,10 @@ import numpy as np
 from impact_hal import geometry
 from impact_hal.errors import DeviceNotFoundError
 from impact_hal.interfaces import TeleopDevice
+from impact_hal.teleop.keymap import KeyBinding, trigger_for_width
 from impact_hal.types import Pose, TeleopSample
 
-__all__ = ["SpaceMouseConfig", "SpaceMouseTeleop"]
+__all__ = ["SpaceMouseConfig", "SpaceMouseTeleop", "button_bindings"]
 
 INSTALL_HINT = "pip install pyspacemouse"
 
@@ -52,6 +57,20 @@ class SpaceMouseConfig:
         for name in ("speed", "angular_speed", "long_press", "max_dt"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+
+
+def button_bindings(config: SpaceMouseConfig | None = None) -> tuple[KeyBinding, ...]:
+    """The SpaceMouse's controls as a person reads them (the screen and ``--help``)."""
+    cfg = config or SpaceMouseConfig()
+    c, g, t = cfg.clutch_button, cfg.gripper_button, f"{cfg.long_press:g} s"
+    return (
+        KeyBinding(f"button {c}", "engage / release the clutch (moves only while engaged)"),
+        KeyBinding("puck", f"push / tilt: move and rotate (up to {cfg.speed:g} m/s, {cfg.angular_speed:g} rad/s)"),
+        KeyBinding(f"button {g}", "close / open the gripper"),
+        KeyBinding(f"hold button {c} {t}", "end the episode and keep it"),
+        KeyBinding(f"hold button {g} {t}", "end the episode and drop it"),
+        KeyBinding("Ctrl-C", "quit"),
+    )
 
 
 class _Button:
@@ -118,6 +137,27 @@ class SpaceMouseTeleop(TeleopDevice):
     def pose(self) -> Pose:
         return self._pose
 
+    @property
+    def clutch(self) -> bool:
+        return self._clutch
+
+    @property
+    def trigger(self) -> float:
+        return self._trigger
+
+    @property
+    def pending_end(self) -> None:
+        """Nothing waits for a confirmation: the long press is the deliberate act."""
+        return None
+
+    def bindings(self) -> tuple[KeyBinding, ...]:
+        return button_bindings(self.config)
+
+    def start_gripper_at(self, width: float, max_width: float) -> None:
+        """Start the gripper command from a measured `width` (m): the gripper button then toggles
+        from there (open if it is more than half closed, else closed)."""
+        self._trigger = trigger_for_width(width, max_width)
+
     def _connect(self) -> None:
         self._reset()
         if self._reader_arg is not None:
@@ -170,6 +210,8 @@ class SpaceMouseTeleop(TeleopDevice):
         c_short, c_long = self._buttons[0].update(pressed(cfg.clutch_button), now, cfg.long_press)
         g_short, g_long = self._buttons[1].update(pressed(cfg.gripper_button), now, cfg.long_press)
         self._clutch ^= c_short
+        if c_long or g_long:  # the episode ended: the next one starts when the operator engages again
+            self._clutch = False
         if g_short:
             self._trigger = 0.0 if self._trigger > 0.5 else 1.0
         return TeleopSample(self._pose, self._clutch, self._trigger, now, retain=c_long, discard=g_long)
