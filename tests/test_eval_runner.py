@@ -91,6 +91,8 @@ def test_representative_episode_is_the_median_f_mean_success() -> None:
         (["--task", "wipe", "--seed", "-1"], "--seed"),
         (["--task", "wipe", "--max-seconds", "0"], "--max-seconds"),
         (["--task", "wipe", "--policy", "ckpt.pt"], "not a checkpoint or training folder"),
+        (["--task", "wipe", "--policy", "/"], "no checkpoint here"),
+        (["--task", "wipe", "--graph"], "--graph runs the policy as the policy node"),
         (["--task", "wipe", "--config", "/nonexistent/x.toml"], "config file not found"),
     ],
 )

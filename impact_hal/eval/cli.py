@@ -29,6 +29,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         max_seconds=args.max_seconds,
         operator=args.operator,
         policy=args.policy,
+        graph=args.graph,
     )
     spec.check()  # bad input: one line (ConfigError), before anything is written
     with _native_stdout_to_stderr():
@@ -64,6 +65,12 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
         metavar="CKPT",
         help="roll out this trained policy (checkpoint or training folder) instead of the operator, "
         "under its one --controller: adaptive runs the learned law on the policy's k_st, low/high their fixed K",
+    )
+    p.add_argument(
+        "--graph",
+        action="store_true",
+        help="with --policy: run it as the policy node over Zenoh (its own process per episode, lockstep on "
+        "loopback) instead of in-process; the same seed gives the same result (docs/eval.md)",
     )
     p.add_argument("--episodes", type=int, default=25, help="episodes per controller (default 25, as the paper)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed + 1, ...)")

@@ -6,10 +6,14 @@ their fixed K (their k_st output is dropped, so the fixed law sees no field it i
 policy rate (50 Hz, paper III-D) the rollout reads the arm, the gripper, the F/T sensor and the
 cameras, asks the policy for the next target and hands it to the 1 kHz loop, exactly as the
 policy node does over Zenoh, but in one process so that it runs in lockstep at simulation speed.
+`impact_hal.eval.graph` runs the same episode with the policy node in its own process over
+Zenoh (``impact eval --graph``); the pieces both share live here (`policy_gains`,
+`SuccessPoll`, `EpisodeStats`, `policy_result`), so that the two give the same result.
 
-An episode ends when the task's success check holds (polled at 10 Hz: the board is clean and the
-eraser back, the plug seated) or after the task's time budget; a policy presses no
-retain / discard button, so the outcome is "success" or "timeout".
+An episode ends when the task's success check holds (polled at 10 Hz of sim time, on a policy
+step, after the step's read and before its compute: the board is clean and the eraser back,
+the plug seated) or after the task's time budget; a policy presses no retain / discard button,
+so the outcome is "success" or "timeout".
 """
 
 from __future__ import annotations
@@ -23,16 +27,130 @@ from impact_hal.errors import ConfigError
 
 if TYPE_CHECKING:
     from impact_hal.config import ControllerConfig, SafetyConfig
+    from impact_hal.control import CartesianImpedanceController
     from impact_hal.interfaces import Robot
     from impact_hal.learning.policy import ImpACTPolicy
     from impact_hal.tasks.episode import EpisodeResult, TickObserver
+    from impact_hal.tasks.registry import TaskSpec
+    from impact_hal.types import Wrench
 
-__all__ = ["POLICY_LAWS", "POLICY_RATE_HZ", "run_policy_episode"]
+__all__ = [
+    "POLICY_LAWS",
+    "POLICY_RATE_HZ",
+    "EpisodeStats",
+    "SuccessPoll",
+    "policy_gains",
+    "policy_result",
+    "policy_task",
+    "run_policy_episode",
+]
 
 POLICY_RATE_HZ = 50.0  # the paper's policy rate
 SUCCESS_POLL_S = 0.1  # s of sim time between success checks
 # the controller law a policy trained under each condition runs on (paper Sec. IV-V)
 POLICY_LAWS = {"low": "low", "high": "high", "adaptive": "learned"}
+
+
+def policy_gains(condition_law: str, controller_config: ControllerConfig | None) -> ControllerConfig:
+    """`controller_config` (default: the paper's) on the law a policy of `condition_law` runs on."""
+    from impact_hal.config import ControllerConfig
+
+    try:
+        law = POLICY_LAWS[condition_law]
+    except KeyError:
+        raise ConfigError(f"a policy runs under {sorted(POLICY_LAWS)}, got {condition_law!r}") from None
+    return dataclasses.replace(controller_config or ControllerConfig(), stiffness=law)
+
+
+def policy_task(robot: Robot, task: str, cameras: tuple[str, ...]) -> TaskSpec:
+    """The task's spec, after checking that `robot` stands in its scene with `cameras`."""
+    from impact_hal.tasks.registry import get_task
+
+    spec = get_task(task)
+    if robot.scene is None or robot.scene.name != spec.scene:
+        raise ConfigError(f"task {task!r} needs a simulated robot in scene {spec.scene!r}")
+    missing = [c for c in cameras if c not in robot.cameras]
+    if missing:
+        raise ConfigError(f"the policy needs cameras {list(cameras)}; the robot has no {missing}")
+    return spec
+
+
+class SuccessPoll:
+    """When an episode checks the task's success: on the first policy step at or after each
+    `every` s of sim time from `start` (a check costs a scene query, not worth every step)."""
+
+    def __init__(self, start: float, every: float = SUCCESS_POLL_S) -> None:
+        self.next = start
+        self.every = every
+
+    def due(self, stamp: float) -> bool:
+        if stamp < self.next:
+            return False
+        self.next = stamp + self.every
+        return True
+
+
+class EpisodeStats:
+    """A tick observer's running statistics of an episode: peak |F_ext|, the mean |F_ext| over
+    contact ticks (above `tasks.episode.CONTACT_FORCE`) and the highest k_st applied."""
+
+    def __init__(self) -> None:
+        from impact_hal.tasks.episode import CONTACT_FORCE
+
+        self.contact_force = CONTACT_FORCE
+        self.peak = self.force_sum = self.k_max = 0.0
+        self.contact_ticks = 0
+
+    def tick(self, controller: CartesianImpedanceController, wrench: Wrench | None) -> None:
+        if wrench is not None:
+            f = wrench.force
+            mag = math.sqrt(float(f @ f))
+            self.peak = max(self.peak, mag)
+            if mag > self.contact_force:
+                self.force_sum += mag
+                self.contact_ticks += 1
+        self.k_max = max(self.k_max, controller.k_st)
+
+
+def policy_result(
+    robot: Robot,
+    task: str,
+    law: str,
+    seed: int,
+    *,
+    success: bool,
+    ticks: int,
+    wall_time: float,
+    stats: EpisodeStats,
+    polls: int,
+    safety_rejections: int,
+) -> EpisodeResult:
+    """The `EpisodeResult` of a policy rollout, with the task state read from `robot` now."""
+    from impact_hal.tasks.episode import EpisodeResult
+
+    final = dict(robot.task_state())
+    erased, inserted, depth = (final.get(k) for k in ("erased_fraction", "plug_inserted", "insertion_depth"))
+    return EpisodeResult(
+        task=task,
+        law=law,
+        seed=int(seed),
+        success=success,
+        outcome="success" if success else "timeout",
+        duration=ticks * robot.control_period,
+        wall_time=wall_time,
+        erased_fraction=None if erased is None else float(erased),
+        inserted=None if inserted is None else bool(inserted),
+        insertion_depth=None if depth is None else float(depth),
+        peak_force=stats.peak,
+        mean_contact_force=stats.force_sum / stats.contact_ticks if stats.contact_ticks else 0.0,
+        k_st_max=stats.k_max,
+        polls=int(polls),
+        recorded_polls=0,
+        engagements=0,
+        reclutches=0,
+        safety_rejections=int(safety_rejections),
+        task_state=final,
+    )
 
 
 def run_policy_episode(
@@ -51,32 +169,21 @@ def run_policy_episode(
     """Reset `robot` to `seed` and roll `policy` out on `task` under the law of `condition_law`
     (low, high or adaptive, see `POLICY_LAWS`); the same arguments and `EpisodeResult` as a
     scripted episode (`tasks.run_episode`), with outcome "success" or "timeout"."""
-    from impact_hal.config import ControllerConfig
     from impact_hal.control import ControlLoop, build_controller
     from impact_hal.dataset.features import state_vector
-    from impact_hal.tasks.episode import CONTACT_FORCE, EpisodeResult
-    from impact_hal.tasks.registry import get_task
     from impact_hal.types import GripperState, Wrench
 
-    try:
-        law = POLICY_LAWS[condition_law]
-    except KeyError:
-        raise ConfigError(f"a policy runs under {sorted(POLICY_LAWS)}, got {condition_law!r}") from None
-    spec = get_task(task)
-    if robot.scene is None or robot.scene.name != spec.scene:
-        raise ConfigError(f"task {task!r} needs a simulated robot in scene {spec.scene!r}")
-    missing = [c for c in policy.config.camera_names if c not in robot.cameras]
-    if missing:
-        raise ConfigError(f"the policy needs cameras {list(policy.config.camera_names)}; the robot has no {missing}")
+    gains = policy_gains(condition_law, controller_config)
+    spec = policy_task(robot, task, tuple(policy.config.camera_names))
     robot.reset(seed)
     scene = robot.scene
-    gains = dataclasses.replace(controller_config or ControllerConfig(), stiffness=law)
     controller = build_controller(robot.spec, gains, safety)
     policy.reset()
-    keep_k_st = law == "learned"
+    keep_k_st = gains.stiffness == "learned"
     period = 1.0 / rate
-    stats = {"next": robot.now(), "check": robot.now(), "polls": 0, "errors": 0}
-    acc = {"peak": 0.0, "sum": 0.0, "n": 0, "k_max": 0.0}
+    stats = {"next": robot.now(), "polls": 0, "errors": 0}
+    poll = SuccessPoll(robot.now())
+    acc = EpisodeStats()
     done = {"success": False}
     loop: ControlLoop | None = None
 
@@ -95,23 +202,14 @@ def run_policy_episode(
             return None
         if not keep_k_st:
             target = dataclasses.replace(target, k_st=None)
-        if state.stamp >= stats["check"]:
-            stats["check"] = state.stamp + SUCCESS_POLL_S
-            if spec.success(robot, scene) and loop is not None:  # type: ignore[arg-type]
-                done["success"] = True
-                loop.stop()
+        if poll.due(state.stamp) and spec.success(robot, scene) and loop is not None:  # type: ignore[arg-type]
+            done["success"] = True
+            loop.stop()  # after this tick, as the graph's controller does
         return target
 
     def tick(n: int, state: Any, tau: Any) -> None:
         wrench = loop.last_wrench if loop is not None else None
-        if wrench is not None:
-            f = wrench.force
-            mag = math.sqrt(float(f @ f))
-            acc["peak"] = max(acc["peak"], mag)
-            if mag > CONTACT_FORCE:
-                acc["sum"] += mag
-                acc["n"] += 1
-        acc["k_max"] = max(acc["k_max"], controller.k_st)
+        acc.tick(controller, wrench)
         if on_tick is not None:
             on_tick(controller, state, wrench)
 
@@ -119,26 +217,15 @@ def run_policy_episode(
     wall = time.perf_counter()
     ticks = loop.run(duration=spec.max_seconds if max_seconds is None else max_seconds)
     wall = time.perf_counter() - wall
-    final = dict(robot.task_state())
-    erased, inserted, depth = (final.get(k) for k in ("erased_fraction", "plug_inserted", "insertion_depth"))
-    return EpisodeResult(
-        task=task,
-        law=law,
-        seed=int(seed),
+    return policy_result(
+        robot,
+        task,
+        gains.stiffness,
+        seed,
         success=done["success"],
-        outcome="success" if done["success"] else "timeout",
-        duration=ticks * robot.control_period,
+        ticks=ticks,
         wall_time=wall,
-        erased_fraction=None if erased is None else float(erased),
-        inserted=None if inserted is None else bool(inserted),
-        insertion_depth=None if depth is None else float(depth),
-        peak_force=acc["peak"],
-        mean_contact_force=acc["sum"] / acc["n"] if acc["n"] else 0.0,
-        k_st_max=acc["k_max"],
+        stats=acc,
         polls=int(stats["polls"]),
-        recorded_polls=0,
-        engagements=0,
-        reclutches=0,
         safety_rejections=int(controller.counters.targets_rejected),
-        task_state=final,
     )

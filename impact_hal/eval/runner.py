@@ -6,12 +6,20 @@ jobs (controller, seed), seeds S, S+1, ..., S+N-1 for every controller, so the s
 operator variation are compared across controllers. A worker writes the episode's 1 kHz
 telemetry to ``DIR/telemetry/<controller>/episode_<seed:06d>.parquet`` and returns a small
 summary; the metrics are computed in the parent FROM those files (`metrics.episode_metrics`).
+
+With a policy (`EvalSpec.policy`) the episodes are policy rollouts: in-process by default
+(`rollout.run_policy_episode`), or with `EvalSpec.graph` as the deployed graph, the worker
+being the controller node and the policy node a process of its own per episode, over Zenoh
+(`graph.run_graph_episode`; its output in ``DIR/logs/<controller>/episode_<seed:06d>.policy.log``).
+Both give the same result (docs/eval.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.util
+import json
 import math
 import multiprocessing as mp
 import os
@@ -34,6 +42,7 @@ __all__ = [
     "aggregate",
     "check_out_dir",
     "default_config_path",
+    "episode_log_path",
     "episode_telemetry_path",
     "eval_config",
     "parse_condition",
@@ -113,6 +122,7 @@ class EvalSpec:
     max_seconds: float | None = None
     operator: str = "scripted"
     policy: str | None = None
+    graph: bool = False  # the policy as the policy node over Zenoh (graph.py), not in-process
 
     def check(self) -> None:
         """Raise `ConfigError` (one line) on bad input; writes nothing."""
@@ -128,11 +138,16 @@ class EvalSpec:
             parse_condition(c).controller_config(ControllerConfig())
         if len(set(self.controllers)) != len(self.controllers):
             raise ConfigError(f"controller listed twice: {list(self.controllers)}")
+        if self.graph and self.policy is None:
+            raise ConfigError("--graph runs the policy as the policy node over Zenoh: give --policy CKPT")
+        if self.graph and importlib.util.find_spec("zenoh") is None:
+            raise ConfigError("--graph needs eclipse-zenoh: pip install 'impact_hal[transport]'")
         if self.policy is not None:
             from impact_hal.eval.rollout import POLICY_LAWS
 
             if not Path(self.policy).is_dir():
                 raise ConfigError(f"--policy {self.policy}: not a checkpoint or training folder")
+            resolve_checkpoint(self.policy)
             if len(self.controllers) != 1:
                 raise ConfigError(
                     "--policy evaluates one policy on the controller it was trained with: give exactly one "
@@ -173,6 +188,17 @@ def check_out_dir(out: Path) -> None:
         raise ConfigError(f"--out {p}: cannot create anything in {probe} ({exc.strerror})") from None
 
 
+def resolve_checkpoint(policy: str | Path) -> Path:
+    """The checkpoint folder `policy` names (itself, or a training folder's latest), absolute:
+    every worker and policy node of a run loads this one, even if training writes a newer one."""
+    from impact_hal.learning.checkpoint import find_checkpoint
+
+    try:
+        return find_checkpoint(policy).resolve()
+    except FileNotFoundError as exc:
+        raise ConfigError(f"--policy {exc}") from None
+
+
 def default_config_path(task: str) -> Path:
     """configs/tasks/<task>.toml when it exists, else configs/mujoco_<task>.toml."""
     p = REPO_ROOT / "configs" / "tasks" / f"{task}.toml"
@@ -196,33 +222,58 @@ def episode_telemetry_path(out: Path, controller: str, seed: int) -> Path:
     return Path(out) / "telemetry" / controller / f"episode_{int(seed):06d}.parquet"
 
 
+def episode_log_path(out: Path, controller: str, seed: int) -> Path:
+    """Where a graph episode's policy node writes its output."""
+    return Path(out) / "logs" / controller / f"episode_{int(seed):06d}.policy.log"
+
+
 # -------------------------------------------------------------------- worker side
 
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(cfg: Any, task: str, policy: str | None = None) -> None:
+def _worker_init(
+    cfg: Any,
+    task: str,
+    policy: str | None = None,
+    graph: bool = False,
+    cfg_path: str | None = None,
+    out: str | None = None,
+) -> None:
     """Build and connect this worker's simulator once (with the cameras a policy needs, at its
-    image size, when one is given; a policy is loaded once per worker, on the CPU, one thread).
-    Native libraries print to fd 1: send it to stderr, so the parent's stdout carries only its
-    own output (one JSON object)."""
+    image size, when one is given; in-process, a policy is loaded once per worker, on the CPU,
+    one thread; with `graph` each episode's policy node loads it). Native libraries print to
+    fd 1: send it to stderr, so the parent's stdout carries only its own output (one JSON object)."""
     os.dup2(2, 1)
     from impact_hal.config import create_robot
 
-    loaded = None
+    run: Callable[..., Any] | None = None
     if policy is not None:
-        import torch
-
-        from impact_hal.learning.policy import ImpACTPolicy
+        from impact_hal.learning.checkpoint import CONFIG_FILE
+        from impact_hal.learning.config import ACTConfig
         from impact_hal.types import CameraSpec
 
-        torch.set_num_threads(1)  # one worker per core
-        loaded = ImpACTPolicy.load(policy, device="cpu", k_min=cfg.controller.k_min, k_max=cfg.controller.k_max)
-        h, w = loaded.config.image_size
-        cfg = dataclasses.replace(cfg, cameras=tuple(CameraSpec(n, h, w) for n in loaded.config.camera_names))
+        act = ACTConfig.from_dict(json.loads((Path(policy) / CONFIG_FILE).read_text()))
+        if graph:
+            from impact_hal.eval.graph import run_graph_episode
+
+            run = functools.partial(
+                run_graph_episode, checkpoint=policy, config_path=cfg_path, cameras=tuple(act.camera_names)
+            )
+        else:
+            import torch
+
+            from impact_hal.eval.rollout import run_policy_episode
+            from impact_hal.learning.policy import ImpACTPolicy
+
+            torch.set_num_threads(1)  # one worker per core
+            k = {"k_min": cfg.controller.k_min, "k_max": cfg.controller.k_max}
+            run = functools.partial(run_policy_episode, policy=ImpACTPolicy.load(policy, device="cpu", **k))
+        h, w = act.image_size
+        cfg = dataclasses.replace(cfg, cameras=tuple(CameraSpec(n, h, w) for n in act.camera_names))
     robot = create_robot(cfg)
     robot.connect()
-    _WORKER.update(robot=robot, cfg=cfg, task=task, policy=loaded)
+    _WORKER.update(robot=robot, cfg=cfg, task=task, run=run, graph=graph, out=out)
 
 
 def _run_job(job: tuple[str, int, float | None, str]) -> dict[str, Any]:
@@ -236,13 +287,12 @@ def _run_job(job: tuple[str, int, float | None, str]) -> dict[str, Any]:
     t0 = time.time()
     try:
         condition = parse_condition(controller)
-        policy = _WORKER.get("policy")
         rec.start(task=task, controller=controller, seed=seed, scene=scene_metadata(robot.scene))
-        run: Callable[..., Any] = run_episode
-        if policy is not None:  # the policy drives instead of the scripted operator
-            from impact_hal.eval.rollout import run_policy_episode
-
-            run = functools.partial(run_policy_episode, policy=policy)
+        run: Callable[..., Any] = _WORKER.get("run") or run_episode  # a policy drives, or the scripted operator
+        if _WORKER.get("graph"):
+            log_path = episode_log_path(Path(_WORKER["out"]), controller, seed)
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            run = functools.partial(run, config=cfg, log_path=log_path)
         res = run(
             robot,
             condition.law,
@@ -357,8 +407,9 @@ def run_eval(
     results: dict[tuple[str, int], dict[str, Any]] = {}
     t0 = time.perf_counter()
     ctx = mp.get_context("spawn")
-    policy = str(Path(spec.policy).resolve()) if spec.policy is not None else None
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(cfg, spec.task, policy)) as pool:
+    policy = str(resolve_checkpoint(spec.policy)) if spec.policy is not None else None
+    init = (cfg, spec.task, policy, spec.graph, str(cfg_path.resolve()), str(out.resolve()))
+    with ctx.Pool(workers, initializer=_worker_init, initargs=init) as pool:
         for done, r in enumerate(pool.imap_unordered(_run_job, jobs), start=1):
             if r["path"] is not None:
                 r["metrics"] = _episode_metrics(r["path"])
@@ -371,6 +422,8 @@ def run_eval(
     res: dict[str, Any] = {
         "task": spec.task,
         "operator": spec.operator if spec.policy is None else f"policy {spec.policy}",
+        "checkpoint": policy,
+        "policy_transport": None if spec.policy is None else "zenoh" if spec.graph else "in-process",
         "episodes": spec.episodes,
         "seed": spec.seed,
         "workers": workers,
