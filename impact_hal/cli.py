@@ -193,6 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
     from impact_hal.reproduce.cli import add_reproduce_parser  # light: the command imports lazily
 
     add_reproduce_parser(sub)
+    from impact_hal.monitor.view import add_view_parser  # light: rerun is imported when the command runs
+
+    add_view_parser(sub)
 
     p = sub.add_parser("demo", help="run the main demo", description=cmd_demo.__doc__)
     p.add_argument("--config", default=str(REPO_ROOT / "configs" / "mujoco_wipe.toml"), help="TOML config")

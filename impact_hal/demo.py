@@ -3,8 +3,10 @@
 The Panda grasps the eraser, presses it onto the whiteboard, sweeps over every mark, puts the
 eraser back and returns home. Targets arrive at 50 Hz, as from a teleoperator; the 1 kHz loop
 runs the configured stiffness law (adaptive by default), and everything is logged to a rerun
-recording (poses, trail, stiffness ellipsoid, k_st, wrench, gripper, both cameras, erased
-fraction). Runs on any simulated backend named in the config; it finishes by itself.
+recording through the monitor's `MonitorView` and blueprint (docs/monitor.md): the robot, the
+scene and the ink's erasure in 3D, trail, stiffness ellipsoid, k_st and K, force, gripper, both
+cameras, task progress and holds; the file is compacted when the run ends. Runs on any
+simulated backend named in the config; it finishes by itself.
 """
 
 from __future__ import annotations
@@ -140,7 +142,8 @@ class PlanFollower:
 
 def run_demo(robot: Robot, config_path: Path, seconds: float | None, out: Path) -> dict[str, float | str]:
     """Run the scripted wipe on a connected robot and log it to `out`; returns a summary."""
-    from impact_hal.nodes.rerun_view import RerunView
+    from impact_hal.monitor.blueprint import Layout, stiffness_range_for
+    from impact_hal.monitor.recording import MonitorView
 
     cfg = load_config(config_path)
     scene = robot.scene
@@ -150,23 +153,33 @@ def run_demo(robot: Robot, config_path: Path, seconds: float | None, out: Path) 
     controller = build_controller(robot.spec, cfg.controller, cfg.safety)
     start = robot.arm.read().tcp_pose.position.copy()
     follower = PlanFollower(wipe_plan(scene, start), start, 1.0 / TARGET_RATE_HZ)
-    view = RerunView("impact_hal_demo", save=out)
+    # The demo presses to a planned depth (PRESS_DEPTH), not into a force band: no band drawn.
+    layout = Layout(tuple(robot.cameras), stiffness_range_for(cfg.controller.k_max))
+    view = MonitorView("impact_hal_demo", save=out, layout=layout, scene=scene)
+    free = [b.name for b in scene.bodies if not b.fixed]
     log_every = max(1, round(LOG_PERIOD / robot.control_period))
     cam_every = max(1, round(CAMERA_PERIOD / robot.control_period))
+    was_holding = [False]
     stats = {"k_st_min": math.inf, "k_st_max": 0.0, "peak_force": 0.0, "erased": 0.0}
 
     def publish(state: ArmState, wrench: object, diag: object) -> None:
+        view.set_time(state.stamp)
+        if robot.gripper is not None:
+            view.log_gripper(robot.gripper.read())
         view.log_arm(state)
         if follower.current is not None:
             view.log_target(follower.current.pose)
         view.log_stiffness(diag.stiffness, diag.k_st, state.tcp_pose.position)  # type: ignore[attr-defined]
         view.log_wrench(wrench, state.tcp_pose.position)  # type: ignore[arg-type]
-        if robot.gripper is not None:
-            view.log_gripper(robot.gripper.read())
-        erased = float(robot.task_state().get("erased_fraction", 0.0))
-        view.log_scalar("task/erased_fraction", erased)
-        if diag.holding:  # type: ignore[attr-defined]
-            view.log_fault(f"holding at k_min: target rejected ({diag.rejection})")  # type: ignore[attr-defined]
+        task = robot.task_state()
+        view.log_task(task)
+        view.log_bodies({name: robot.object_pose(name) for name in free})
+        erased = float(task.get("erased_fraction", 0.0))
+        holding = bool(diag.holding)  # type: ignore[attr-defined]
+        if holding != was_holding[0]:
+            text = f"holding at k_min: target rejected ({diag.rejection})" if holding else "tracking again"  # type: ignore[attr-defined]
+            view.log_fault(text, level="WARN" if holding else "INFO")
+            was_holding[0] = holding
         stats["erased"] = erased
         stats["k_st_min"] = min(stats["k_st_min"], diag.k_st)  # type: ignore[attr-defined]
         stats["k_st_max"] = max(stats["k_st_max"], diag.k_st)  # type: ignore[attr-defined]
@@ -175,7 +188,9 @@ def run_demo(robot: Robot, config_path: Path, seconds: float | None, out: Path) 
     def cameras(tick: int, state: ArmState, applied: np.ndarray) -> None:
         if tick % cam_every == 0:
             for cam in robot.cameras.values():
-                view.log_camera(cam.read())
+                frame = cam.read()
+                view.set_time(frame.stamp)
+                view.log_camera(frame)
 
     loop = ControlLoop(
         robot, controller, target_provider=follower, publish=publish, publish_every=log_every, on_tick=[cameras]
@@ -185,6 +200,7 @@ def run_demo(robot: Robot, config_path: Path, seconds: float | None, out: Path) 
     ticks = loop.run(duration=duration)
     wall = time.perf_counter() - wall
     view.close()
+    size_before, size_after = view.compaction or (0, 0)
     final = robot.task_state()
     return {
         "backend": getattr(robot, "backend", "?"),
@@ -198,6 +214,8 @@ def run_demo(robot: Robot, config_path: Path, seconds: float | None, out: Path) 
         "tick_p99_us": round(loop.timer.p99_us, 1),
         "torque_saturations": int(controller.counters.torque_saturated),
         "recording": str(out),
+        "recording_bytes": size_after,
+        "recording_bytes_uncompacted": size_before,
     }
 
 
@@ -209,5 +227,5 @@ def main(args: argparse.Namespace) -> int:
     with robot:
         summary = run_demo(robot, config_path, seconds, Path(args.out))
     print(json.dumps(summary, indent=2))
-    print(f"open the recording with: rerun {args.out}")
+    print(f"open the recording with: impact view {args.out}   (or: impact view {args.out} --web)")
     return 0

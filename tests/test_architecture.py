@@ -55,6 +55,8 @@ LAYERS: tuple[Mapping[str, tuple[str, ...]], ...] = (
         "dataset": ("impact_hal.dataset",),
         # The ACT model, training and deployment: over the value types, not tied to a backend.
         "learning": ("impact_hal.learning",),
+        # The rerun monitor's drawing: over the value types, the model and the scene.
+        "monitor": ("impact_hal.monitor",),
     },
     {
         "transport": ("impact_hal.transport",),
@@ -68,7 +70,9 @@ LAYERS: tuple[Mapping[str, tuple[str, ...]], ...] = (
         "testing": ("impact_hal.testing",),
     },
     {
-        "nodes": ("impact_hal.nodes",),
+        # `impact eval --graph` composes the controller and policy nodes: it sits with them
+        # (the runner imports it lazily, only for --graph).
+        "nodes": ("impact_hal.nodes", "impact_hal.eval.graph"),
         # The paper's experiment end to end (record, train, evaluate, report) over the library.
         "reproduce": ("impact_hal.reproduce",),
     },

@@ -139,15 +139,15 @@ def test_camera_schedule_staggers_and_skips() -> None:
 def test_monitor_draws_what_it_hears(tmp_path: Path) -> None:
     pytest.importorskip("zenoh")
     pytest.importorskip("rerun")
+    from impact_hal.monitor.recording import MonitorView
     from impact_hal.nodes.monitor import MonitorNode
-    from impact_hal.nodes.rerun_view import RerunView
     from impact_hal.transport import keys
     from impact_hal.transport.node import Node
     from impact_hal.transport.session import TransportConfig, free_port
 
     transport = TransportConfig(port=free_port())
     out = tmp_path / "m.rrd"
-    monitor = MonitorNode(RerunView("test", save=out), "monbot", rate=30.0, transport=transport)
+    monitor = MonitorNode(MonitorView("test", save=out), "monbot", rate=30.0, transport=transport)
     src = Node("src", "monbot", transport=transport, health_period=None)
     try:
         state = src.publisher(keys.state("monbot"), RobotObservation)

@@ -1,15 +1,18 @@
 """The monitor node: a live rerun view of one robot's graph, from Zenoh only.
 
-``python -m impact_hal.nodes.monitor [--config FILE] [--spawn] [--save out/demo.rrd] [--serve]``
+``python -m impact_hal.nodes.monitor [--config FILE] [--spawn] [--save out/demo.rrd] [--serve] [--band LO HI]``
 
 It subscribes to ``state``, ``target``, ``diagnostics``, ``camera/*``, ``health`` and
 ``episode``; the callbacks only keep the newest message of each. A `rate` Hz timer (30 by
-default, wall clock) draws what is new through `RerunView`: TCP and target poses with a trail,
-the stiffness ellipsoid (axes and radii from K_c), ``k_st`` and K_x/K_y/K_z, F_ext as an arrow and
-its components, gripper, camera images, the controller's faults and every node's health
-changes. States are drawn at most once per ``1 / rate`` s of backend time too, so a lockstep run
-faster than real time does not flood the recording. It runs in its own process: nothing here
-ever touches the 1 kHz loop.
+default, wall clock) draws what is new through `impact_hal.monitor.recording.MonitorView`, with
+the monitor's blueprint (docs/monitor.md): the robot from its URDF and the config's scene in 3D,
+TCP and target poses with a trail, the stiffness ellipsoid, ``k_st`` and K_x/K_y/K_z, F_ext as an
+arrow, |F| and F_z against the task's force band, gripper, camera images, and a timeline of the
+controller's fault bits (every `Fault` bit by name, so new bits need no change here), holds and
+every node's health changes. Free bodies follow the hand while the gripper holds them (the
+monitor hears the robot, not the simulator). States are drawn at most once per ``1 / rate`` s
+of backend time too, so a lockstep run faster than real time does not flood the recording. It
+runs in its own process: nothing here ever touches the 1 kHz loop.
 """
 
 from __future__ import annotations
@@ -21,7 +24,9 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from impact_hal.errors import ConfigError
 from impact_hal.nodes.common import node_parser, node_transport, run_node
+from impact_hal.scene import Scene, build_scene
 from impact_hal.transport import keys
 from impact_hal.transport.messages import ControllerDiagnostics, EpisodeEvent, Fault, Health, RobotObservation, Status
 from impact_hal.transport.node import Node
@@ -29,19 +34,43 @@ from impact_hal.types import CameraFrame, ImpedanceTarget
 
 if TYPE_CHECKING:
     from impact_hal.config import ImpactConfig
-    from impact_hal.nodes.rerun_view import RerunView
+    from impact_hal.monitor.recording import MonitorView
     from impact_hal.transport.session import TransportConfig
 
-__all__ = ["MonitorNode", "main"]
+__all__ = ["MonitorNode", "config_scene", "default_force_band", "fault_level", "fault_text", "main"]
 
 log = logging.getLogger(__name__)
 
 
 def fault_text(diag: ControllerDiagnostics) -> str:
-    """A one-line description of the controller's fault bits."""
+    """A one-line description of the controller's fault bits (every bit of `Fault`, by name)."""
     names = [f.name for f in Fault if f and f in diag.faults]
     state = "holding at k_min" if diag.holding else "tracking"
     return f"controller {state}: {', '.join(n for n in names if n) or 'no fault'} (target age {diag.target_age:.3f} s)"
+
+
+def fault_level(diag: ControllerDiagnostics) -> str:
+    """ERROR while holding, WARN for a fault bit without a hold, INFO when all is clear again."""
+    return "ERROR" if diag.holding else ("WARN" if diag.faults else "INFO")
+
+
+def config_scene(config: ImpactConfig, seed: int | None = None) -> Scene | None:
+    """The scene the config's backend builds (same name and seed), or None (a real robot)."""
+    name = config.backend.options.get("scene")
+    if name is None:
+        return None
+    return build_scene(str(name), int(config.backend.options.get("seed", 0) if seed is None else seed))
+
+
+def default_force_band(scene: Scene | None) -> tuple[float, float] | None:
+    """The force band of the task that runs in `scene`: its operator's AR gauge band on |F_ext|
+    (`impact_hal.tasks.GaugeBand`, the same for every task today); None for a scene with no task."""
+    from impact_hal.tasks import TASKS, GaugeBand
+
+    if scene is None or not any(spec.scene == scene.name for spec in TASKS.values()):
+        return None
+    band = GaugeBand()
+    return band.low, band.high
 
 
 class MonitorNode(Node):
@@ -49,17 +78,21 @@ class MonitorNode(Node):
 
     def __init__(
         self,
-        view: RerunView,
+        view: MonitorView,
         robot: str = "panda",
         *,
+        scene: Scene | None = None,
         name: str = "monitor",
         rate: float = 30.0,
         transport: TransportConfig | None = None,
         handle_signals: bool = False,
     ) -> None:
         super().__init__(name, robot, transport=transport, handle_signals=handle_signals)
+        from impact_hal.monitor.scene3d import GraspFollower
+
         self.view = view
         self.period = 1.0 / rate
+        self._bodies = GraspFollower(scene) if scene is not None else None
         self._lock = threading.Lock()
         self._state: RobotObservation | None = None
         self._target: ImpedanceTarget | None = None
@@ -119,11 +152,15 @@ class MonitorNode(Node):
 
     def _draw_state(self, obs: RobotObservation) -> None:
         view = self.view
-        view.log_arm(obs.arm)  # sets the time line to the state's stamp
+        view.set_time(obs.stamp)
+        if obs.gripper is not None:
+            view.log_gripper(obs.gripper)  # before the arm: the fingers are drawn at this width
+        view.log_arm(obs.arm)
         at = obs.arm.tcp_pose.position
         view.log_wrench(obs.wrench, at)
-        if obs.gripper is not None:
-            view.log_gripper(obs.gripper)
+        if self._bodies is not None:
+            holding = obs.gripper is not None and obs.gripper.object_detected
+            view.log_bodies(self._bodies.update(obs.arm.tcp_pose, holding))
         target = self._target
         if target is not None:
             view.log_target(target.pose)
@@ -137,7 +174,7 @@ class MonitorNode(Node):
             key = (int(diag.faults), diag.holding)
             if key != self._last_faults:
                 if self._last_faults is not None or diag.faults or diag.holding:
-                    view.log_fault(fault_text(diag))
+                    view.log_text("events/faults", fault_text(diag), level=fault_level(diag))
                 self._last_faults = key
             self.drawn["diagnostics"] += 1
         self.drawn["state"] += 1
@@ -168,18 +205,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save", default=None, help="write the recording to this .rrd file")
     p.add_argument("--serve", action="store_true", help="serve the web viewer")
     p.add_argument("--rate", type=float, default=30.0, help="drawing rate, Hz")
+    p.add_argument("--seed", type=int, default=None, help="scene seed (default: the config's, as the controller)")
+    p.add_argument(
+        "--band",
+        type=float,
+        nargs=2,
+        metavar=("LOW", "HIGH"),
+        default=None,
+        help="force band (N) drawn on the force panel (default: the scene's task's gauge band, if any)",
+    )
+    p.add_argument("--no-band", action="store_true", help="draw no force band")
     return p
 
 
 def _build(args: argparse.Namespace, config: ImpactConfig) -> MonitorNode:
-    from impact_hal.nodes.rerun_view import RerunView
+    from impact_hal.monitor.blueprint import Layout, stiffness_range_for
+    from impact_hal.monitor.recording import MonitorView
 
     if not (args.spawn or args.save or args.serve):
         args.spawn = True  # no output named: open a viewer
-    view = RerunView("impact_hal_monitor", save=args.save, spawn=args.spawn, serve=args.serve)
+    scene = config_scene(config, args.seed)
+    band = None if args.no_band else (tuple(args.band) if args.band else default_force_band(scene))
+    try:
+        layout = Layout(
+            tuple(c.name for c in config.cameras),
+            stiffness_range_for(config.controller.k_max),
+            band,  # type: ignore[arg-type]
+        )
+    except ValueError as exc:
+        raise ConfigError(f"--band: {exc}") from None
+    # no task state on the wire: the ink's erasure is unknown here, so the ink is not drawn
+    view = MonitorView(
+        "impact_hal_monitor", save=args.save, spawn=args.spawn, serve=args.serve, layout=layout, scene=scene, ink=False
+    )
     return MonitorNode(
         view,
         args.robot or config.robot,
+        scene=scene,
         name=args.name,
         rate=args.rate,
         transport=node_transport(config, args),
@@ -190,7 +252,7 @@ def _build(args: argparse.Namespace, config: ImpactConfig) -> MonitorNode:
 def _saved_note(args: argparse.Namespace, code: int) -> None:
     """Where the recording went, once the node has stopped."""
     if args.save and Path(args.save).is_file():
-        log.info("%s: recording saved to %s (open it with: rerun %s)", args.name, args.save, args.save)
+        log.info("%s: recording saved to %s (open it with: impact view %s)", args.name, args.save, args.save)
 
 
 def main(argv: list[str] | None = None) -> int:
