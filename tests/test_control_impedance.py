@@ -133,6 +133,13 @@ def test_per_tick_views_for_observers_are_read_only_and_current():
     assert buf[kern.C_XERR] == ctl.x_err and ctl.active_law is ctl.law and not ctl.holding
     with pytest.raises(ValueError, match="read-only"):
         buf[kern.C_XD] = 0.0
+    named = kern.views(buf, kern.CONTROLLER)  # the same numbers by field name, read-only too
+    np.testing.assert_array_equal(named.xd, tgt.pose.position)
+    np.testing.assert_array_equal(named.qd, tgt.pose.quaternion)
+    assert named.x_err[0] == ctl.x_err
+    np.testing.assert_array_equal(named.tau[: SPEC.dof], ctl.diagnostics().torque)
+    with pytest.raises(ValueError, match="read-only"):
+        named.vd[0] = 1.0
     far = ImpedanceTarget(Pose(tgt.pose.position + np.array([0.5, 0.0, 0.0]), tgt.pose.quaternion), 0.02)
     ctl.compute(st_, far, Wrench(), DT)  # a jump: rejected, the controller holds
     assert ctl.holding and ctl.active_law is ctl.hold_law

@@ -4,6 +4,7 @@ and the linear algebra it does instead of Pinocchio's KKT solver."""
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numba
 import numpy as np
@@ -15,6 +16,11 @@ from impact_hal.config import ControllerConfig, SafetyConfig
 from impact_hal.control import CartesianImpedanceController, FixedStiffness, StiffnessLaw, make_stiffness
 from impact_hal.control import _kernel as kern
 from impact_hal.types import ArmState, Wrench
+
+
+def _named(c: np.ndarray) -> SimpleNamespace:
+    """The controller buffer `c`'s fields by name (numpy views of it)."""
+    return kern.views(c, kern.CONTROLLER)
 
 
 def engine_state(state: ArmState) -> ArmState:
@@ -125,7 +131,7 @@ def test_null_space_term_equals_pinocchios_kkt_solution():
         jac = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
         tau0 = cfg.nullspace_stiffness * (SPEC.q_home - st.q) - 2.0 * np.sqrt(cfg.nullspace_stiffness) * st.dq
         pin.forwardDynamics(model, data, tau0 + data.nle, jac, np.zeros(6), 1e-4)
-        lam = ctl._c[kern.C_LAM : kern.C_LAM + 6]
+        lam = kern.views(ctl.tick_buffer, kern.CONTROLLER).lam
         np.testing.assert_allclose(lam, data.lambda_c, rtol=1e-7, atol=1e-9)
 
 
@@ -136,16 +142,17 @@ def test_a_non_positive_definite_inertia_never_reaches_the_arm():
     st = random_state(np.random.default_rng(0))
     block = engine_state(st).q.base
     c = np.zeros(kern.C_SIZE)
-    c[kern.C_QD + 3] = 1.0
-    c[kern.C_DT] = DT
-    c[kern.C_RATE] = 1000.0
-    c[kern.C_TAUMAX : kern.C_TAUMAX + n] = SPEC.tau_max
-    c[kern.C_PREV : kern.C_PREV + n] = [3.0, -3.0, 0.5, 0.0, 0.2, -0.9, 1.5]
+    v = _named(c)
+    v.qd[3] = 1.0
+    v.dt[0] = DT
+    v.tau_rate[0] = 1000.0
+    v.tau_max[:n] = SPEC.tau_max
+    v.tau_prev[:n] = [3.0, -3.0, 0.5, 0.0, 0.2, -0.9, 1.5]
     law = FixedStiffness.isotropic(500.0, 30.0)
     m = -np.eye(n)
     flags = kern.tick(block, m, np.zeros(n), np.ones((6, n)), np.zeros(3), c, law.s)
     assert flags & kern.F_NONFINITE
-    np.testing.assert_allclose(c[kern.C_TAU : kern.C_TAU + n], [2.0, -2.0, 0.0, 0.0, 0.0, 0.0, 0.5])
+    np.testing.assert_allclose(v.tau[:n], [2.0, -2.0, 0.0, 0.0, 0.0, 0.0, 0.5])
 
 
 # ------------------------------------------------- the kernel's safety code, called directly
@@ -220,13 +227,14 @@ def _tick_buffers(clip_norm: bool, maxp: float, maxr: float):
     zero, so the flags are those of the error clipping alone."""
     n = 7
     c = np.zeros(kern.C_SIZE)
-    c[kern.C_QD + 3] = 1.0
-    c[kern.C_DT] = DT
-    c[kern.C_RATE] = 1000.0
-    c[kern.C_MU] = 1e-6
-    c[kern.C_MAXP], c[kern.C_MAXR] = maxp, maxr
-    c[kern.C_CLIPNORM] = 1.0 if clip_norm else 0.0
-    c[kern.C_TAUMAX : kern.C_TAUMAX + n] = SPEC.tau_max
+    v = _named(c)
+    v.qd[3] = 1.0
+    v.dt[0] = DT
+    v.tau_rate[0] = 1000.0
+    v.mu[0] = 1e-6
+    v.max_pos_err[0], v.max_rot_err[0] = maxp, maxr
+    v.clip_norm[0] = 1.0 if clip_norm else 0.0
+    v.tau_max[:n] = SPEC.tau_max
     law = FixedStiffness.isotropic(500.0, 30.0)
     return c, law.s
 
@@ -235,11 +243,12 @@ def _tick(c, ls, e_pos, qd=(0.0, 0.0, 0.0, 1.0), v_err=(0.0,) * 6):
     n = 7
     st = np.zeros(3 * n + 13)
     st[3 * n + 6] = 1.0  # the arm at the origin, identity orientation, at rest
-    c[kern.C_XD : kern.C_XD + 3] = e_pos
-    c[kern.C_QD : kern.C_QD + 4] = qd
-    c[kern.C_VD : kern.C_VD + 6] = v_err
+    v = _named(c)
+    v.xd[:] = e_pos
+    v.qd[:] = qd
+    v.vd[:] = v_err
     flags = kern.tick(st, np.eye(n), np.zeros(n), np.zeros((6, n)), np.zeros(3), c, ls)
-    return flags, c[kern.C_E : kern.C_E + 6].copy()
+    return flags, v.e.copy()
 
 
 def _about(axis: int, angle: float) -> tuple[float, ...]:
@@ -255,7 +264,7 @@ def test_tick_clips_by_norm_with_exact_flags():
     flags, e = _tick(c, ls, (0.125, 0.0, 0.0))  # on the limit
     assert flags == 0 and e[0] == 0.125
     flags, e = _tick(c, ls, (0.3, -0.4, 0.0))  # position only
-    assert flags == kern.F_CLIPPED and c[kern.C_XERR] == pytest.approx(0.5)
+    assert flags == kern.F_CLIPPED and _named(c).x_err[0] == pytest.approx(0.5)
     np.testing.assert_allclose(e, [0.075, -0.1, 0.0, 0.0, 0.0, 0.0], atol=1e-15)
     for axis in range(3):
         for sign in (1.0, -1.0):
@@ -303,25 +312,121 @@ def test_a_large_twist_error_is_never_clipped(clip_norm):
     for _ in range(2):
         flags, e = _tick(c, ls, (0.01, 0.0, 0.0), v_err=(5.0, -5.0, 5.0, 5.0, -5.0, 5.0))
         assert flags == 0 and e[0] == 0.01
-        np.testing.assert_array_equal(c[kern.C_DE : kern.C_DE + 6], [5.0, -5.0, 5.0, 5.0, -5.0, 5.0])
+        np.testing.assert_array_equal(_named(c).de, [5.0, -5.0, 5.0, 5.0, -5.0, 5.0])
 
 
 def test_tick_reports_the_limiter_flags_too():
     c, ls = _tick_buffers(True, 0.125, 0.25)
-    c[kern.C_KNULL] = 100.0  # tau_0 = K_null (q_home - q): a large posture torque
-    c[kern.C_QHOME : kern.C_QHOME + 7] = [1.0] * 7
+    _named(c).k_null[0] = 100.0  # tau_0 = K_null (q_home - q): a large posture torque
+    _named(c).q_home[:7] = [1.0] * 7
     flags, _ = _tick(c, ls, (0.5, 0.0, 0.0))
     assert flags == kern.F_CLIPPED | kern.F_RATE
-    np.testing.assert_allclose(c[kern.C_TAU : kern.C_TAU + 7], [1.0] * 7)
+    np.testing.assert_allclose(_named(c).tau[:7], [1.0] * 7)
 
 
 def test_an_orientation_error_exactly_at_the_limit_is_not_clipped():
     c, ls = _tick_buffers(True, 0.125, 10.0)
     _, e = _tick(c, ls, (0.0, 0.0, 0.0), _about(2, 0.4))
     r = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])  # the kernel's own norm
-    c[kern.C_MAXR] = r
+    _named(c).max_rot_err[0] = r
     flags, e2 = _tick(c, ls, (0.0, 0.0, 0.0), _about(2, 0.4))
     assert flags == 0 and e2.tolist() == e.tolist()
-    c[kern.C_MAXR] = r * (1.0 - 1e-12)
+    _named(c).max_rot_err[0] = r * (1.0 - 1e-12)
     flags, _ = _tick(c, ls, (0.0, 0.0, 0.0), _about(2, 0.4))
     assert flags == kern.F_CLIPPED
+
+
+# ------------------------------------------------- the records' layouts
+
+
+@pytest.mark.parametrize("layout", [kern.CONTROLLER, kern.LAW], ids=["controller", "law"])
+def test_each_named_field_is_its_own_slice_of_the_flat_buffer(layout):
+    """`views`, a record view (`rec.field`, as the interpreted kernel reads it) and the flat
+    offsets (`C_*`, `L_*`: what `tick_buffer` / `law.s` readers index) address the same numbers;
+    no two fields overlap, and no field name is shadowed by a `numpy.record` attribute."""
+    flat = np.zeros(layout.itemsize // 8)
+    named = kern.views(flat, layout)
+    rec = flat.view(layout)[0]
+    owner = np.full(flat.size, -1)
+    for i, name in enumerate(layout.names):
+        assert not hasattr(np.record, name), name
+        field = getattr(named, name)
+        o, size = kern.offset(layout, name), field.size
+        assert np.all(owner[o : o + size] == -1), f"{name} overlaps {layout.names[owner[o : o + size].max()]}"
+        owner[o : o + size] = i
+        values = np.arange(1.0, size + 1.0) + 100.0 * i
+        field[...] = values.reshape(field.shape)
+        np.testing.assert_array_equal(flat[o : o + size], values)
+        np.testing.assert_array_equal(np.ravel(getattr(rec, name)), values)
+
+
+def test_blocks_that_readers_copy_at_once_are_contiguous():
+    """The controller writes [x_d, q_d, v_d] in one assignment and telemetry copies it and the
+    law's [kind, modal, k_st, k_par, k_perp, d_par, d_perp, k_rot, d_rot, p] as single slices."""
+    target = [kern.offset(kern.CONTROLLER, f) for f in ("xd", "qd", "vd")]
+    assert target == [kern.C_XD, kern.C_XD + 3, kern.C_XD + 7]
+    law = ("kind", "modal", "k_st", "k_par", "k_perp", "d_par", "d_perp", "k_rot", "d_rot", "p")
+    assert [kern.offset(kern.LAW, f) for f in law] == list(range(kern.L_KIND, kern.L_KIND + 10))
+
+
+def test_law_properties_and_state_views_name_the_same_numbers():
+    law = make_stiffness(ControllerConfig(passivity_guard=True))
+    law.state.k_st[0] = 321.0
+    law.state.u2[:] = (0.0, 0.0, 1.0)
+    assert law.k_st == 321.0 and law.s[kern.L_KST] == 321.0 and law.u2 == (0.0, 0.0, 1.0)
+    law.k_max = 900.0
+    assert law.state.k_max[0] == 900.0
+    law.tank.energy = 0.5
+    assert law.state.tank[kern.TANK_ENERGY] == 0.5  # the tank is bound into the law's own record
+
+
+# ------------------------------------------------- drift guard
+
+# The torques of `_drift_sequence` summed three ways, as the controller produced them when the
+# kernel moved to named fields (issue 22: bit-identical before and after, checked on 3 s of the
+# MuJoCo wipe and mock runs). A change of the math moves them far more than the 1e-12 allowed.
+DRIFT_CHECKSUMS = {
+    "adaptive_tank_variants": (164.72087760396056, 0.7213201335163181, 1993.2512325015527),
+    "learned_k_st_and_full_k": (220.32922196920939, 21.648965904140994, 2212.689841088778),
+    "high_axis_clip_limited": (138.73860192807183, 71.82714658683344, 485.4658142762829),
+}
+
+
+def _drift_sequence(case: str) -> np.ndarray:
+    """40 ticks on fixed random states: targets moving every 4 ticks (k_st, then a full K, for the
+    learned law), a varying wrench; the adaptive law with its tank and the direction variants."""
+    rng = np.random.default_rng(22)
+    safety = NO_LIMITS
+    if case == "adaptive_tank_variants":
+        cfg = ControllerConfig(
+            passivity_guard=True, tank_energy_max=0.05, x_err_th=0.005, direction="window", direction_tangential=True
+        )
+    elif case == "learned_k_st_and_full_k":
+        cfg = ControllerConfig(stiffness="learned")
+    else:
+        cfg = ControllerConfig(stiffness="high")
+        safety = SafetyConfig(error_clip="axis", max_position_error=0.01, max_target_jump=1.0)
+    ctl = CartesianImpedanceController(
+        MODEL, SPEC, make_stiffness(cfg), cfg, safety, error_clip=safety.error_clip, singular_damping=1e-5
+    )
+    a = rng.standard_normal((6, 6))
+    taus = []
+    for i in range(40):
+        if i % 4 == 0:
+            kw = {"k_st": 250.0 + 15.0 * i} if i < 20 else {"stiffness": a @ a.T + 300.0 * np.eye(6)}
+            tgt = near_home_target(rng, stamp=i * DT, **(kw if cfg.stiffness == "learned" else {}))
+        w = Wrench(np.array([2.0 * math.sin(0.3 * i), 1.0, 6.0 + 0.5 * i]))
+        taus.append(ctl.compute(engine_state(random_state(rng)), tgt, w, DT).copy())
+    return np.array(taus)
+
+
+def _checksums(taus: np.ndarray) -> tuple[float, float, float]:
+    v = taus.ravel()
+    return float(v.sum()), float((v * np.arange(1.0, v.size + 1.0)).sum() / v.size), float(np.abs(v).sum())
+
+
+@pytest.mark.parametrize("case", sorted(DRIFT_CHECKSUMS))
+def test_torques_of_a_fixed_sequence_do_not_drift(case):
+    got = np.array(_checksums(_drift_sequence(case)))
+    want = np.array(DRIFT_CHECKSUMS[case])
+    np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-12 * float(want[2]))

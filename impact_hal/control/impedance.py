@@ -11,17 +11,19 @@ simulated backends add g(q). The actual pose and twist are the `ArmState`'s (wha
 measures, and what the recorder stores); J, M and C come from the Pinocchio model.
 
 Hot path (one `compute` per 1 kHz tick): two Pinocchio calls and one compiled call.
-`computeAllTerms` on a zero-gravity copy of the model gives M, C dq (its `nle`, since g = 0)
-and the joint Jacobians, `getFrameJacobian` the TCP Jacobian; then `_kernel.tick` (numba) does
-the rest on flat arrays: the pose and twist errors, the stiffness law's step (Algorithm 1 for
-the built-in laws), error clipping, F_c, the posture torque, the null-space projection from
-Cholesky factorisations of M and J M^-1 J^T + mu I (`mu` = `singular_damping` regularises
-Lambda near singularities), J^T (F_c + lambda) and the torque limiter, into preallocated
-buffers. `data.M` and `data.nle` are read through live views (eigenpy maps the Eigen storage),
-never copied; the state goes in as the ArmState's own block when the backend built it with
-`ArmState._from_engine` (one copy otherwise). Only a new target object (50 Hz, not 1 kHz) runs
-Python checks (`TargetGuard`). Nothing per tick builds a dataclass: `diagnostics()` builds the
-frozen snapshot on demand, at the publishing rate.
+`computeAllTerms` on a zero-gravity copy of the model gives M, C dq (its `nle`, since g = 0) and
+the joint Jacobians, `getFrameJacobian` the TCP Jacobian; then `_kernel.tick` (numba) does the
+rest on the controller's buffer and the law's state, records with named fields
+(`_kernel.CONTROLLER`, `_kernel.LAW`; here `self._buf.xd`, `self._buf.dt`, ... name the same
+memory): the pose and twist errors, the stiffness law's step (Algorithm 1 for the built-in
+laws), error clipping, F_c, the posture torque, the null-space projection from Cholesky
+factorisations of M and J M^-1 J^T + mu I (`mu` = `singular_damping` regularises Lambda near
+singularities), J^T (F_c + lambda) and the torque limiter, into preallocated buffers. `data.M`
+and `data.nle` are read through live views (eigenpy maps the Eigen storage), never copied; the
+state goes in as the ArmState's own block when the backend built it with `ArmState._from_engine`
+(one copy otherwise). Only a new target object (50 Hz, not 1 kHz) runs Python checks
+(`TargetGuard`). Nothing per tick builds a dataclass: `diagnostics()` builds the frozen snapshot
+on demand, at the publishing rate.
 """
 
 from __future__ import annotations
@@ -181,27 +183,29 @@ class CartesianImpedanceController:
             raise ValueError("tau_max must be positive, one per joint")
         if not safety.torque_rate_limit > 0.0:
             raise ValueError(f"torque_rate_limit must be > 0, got {safety.torque_rate_limit}")
-        c = self._c = np.zeros(kern.C_SIZE)
-        self._c_view = c.view()
+        self._c = np.zeros(kern.C_SIZE)  # the compiled tick's buffer (layout `_kernel.CONTROLLER`)
+        self._c_view = self._c.view()
         self._c_view.flags.writeable = False
-        c[kern.C_KNULL] = self._k_null
-        c[kern.C_DNULL] = self._d_null
-        c[kern.C_MAXP] = self._max_pos_err
-        c[kern.C_MAXR] = self._max_rot_err
-        c[kern.C_CLIPNORM] = 1.0 if error_clip == "norm" else 0.0
-        c[kern.C_RATE] = safety.torque_rate_limit
-        c[kern.C_MU] = self.singular_damping
-        c[kern.C_QHOME : kern.C_QHOME + n] = spec.q_home
-        c[kern.C_TAUMAX : kern.C_TAUMAX + n] = tau_max
+        c = self._buf = kern.views(self._c, kern.CONTROLLER)  # its fields by name (numpy views)
+        c.k_null[0] = self._k_null
+        c.d_null[0] = self._d_null
+        c.max_pos_err[0] = self._max_pos_err
+        c.max_rot_err[0] = self._max_rot_err
+        c.clip_norm[0] = 1.0 if error_clip == "norm" else 0.0
+        c.tau_rate[0] = safety.torque_rate_limit
+        c.mu[0] = self.singular_damping
+        c.q_home[:n] = spec.q_home
+        c.tau_max[:n] = tau_max
         qd_max = np.asarray(spec.dq_max, dtype=np.float64) * safety.max_joint_speed_scale
-        c[kern.C_IVMAX] = 1.0 / safety.max_tcp_speed if safety.max_tcp_speed > 0.0 else 0.0
-        c[kern.C_IWMAX] = 1.0 / safety.max_tcp_angular_speed if safety.max_tcp_angular_speed > 0.0 else 0.0
+        c.inv_v_max[0] = 1.0 / safety.max_tcp_speed if safety.max_tcp_speed > 0.0 else 0.0
+        c.inv_w_max[0] = 1.0 / safety.max_tcp_angular_speed if safety.max_tcp_angular_speed > 0.0 else 0.0
         if safety.max_joint_speed_scale > 0.0:
-            c[kern.C_IQDMAX : kern.C_IQDMAX + n] = 1.0 / qd_max
-        c[kern.C_RTAU] = safety.reflex_filter_time
-        c[kern.C_DBRAKE : kern.C_DBRAKE + n] = safety.reflex_brake_scale * tau_max / np.asarray(spec.dq_max)
-        c[kern.C_REFLEX] = 1.0 if c[kern.C_IVMAX] or c[kern.C_IWMAX] or safety.max_joint_speed_scale > 0.0 else 0.0
-        self._tau = c[kern.C_TAU : kern.C_TAU + n]  # the command: a view, overwritten every tick
+            c.inv_qd_max[:n] = 1.0 / qd_max
+        c.reflex_tau[0] = safety.reflex_filter_time
+        c.d_brake[:n] = safety.reflex_brake_scale * tau_max / np.asarray(spec.dq_max)
+        c.reflex[0] = 1.0 if c.inv_v_max[0] or c.inv_w_max[0] or safety.max_joint_speed_scale > 0.0 else 0.0
+        self._tau = c.tau[:n]  # the command: a view, overwritten every tick
+        self._target_block = self._c[kern.C_XD : kern.C_VD + 6]  # [x_d, q_d, v_d]: contiguous, written at once
         self._dt = math.nan
         self._law_skipped = False  # mirrors c[C_SKIPLAW], so the tick need not read it back
         self._nblk = 3 * n + 13
@@ -228,10 +232,12 @@ class CartesianImpedanceController:
         st[3 * n + 6] = 1.0  # a unit quaternion
         jac = self._pin.getFrameJacobian(self._pmodel, self._pdata, self._fid, self._lwa)
         c = self._c.copy()
-        c[kern.C_QD + 3] = 1.0
-        c[kern.C_DT] = 1e-3
+        named = kern.views(c, kern.CONTROLLER)
+        named.qd[3] = 1.0
+        named.dt[0] = 1e-3
         law = self.law.s.copy()
-        law[kern.L_KIND] = kern.LAW_ADAPTIVE if self.law.kernel_kind == kern.LAW_EXTERNAL else self.law.kernel_kind
+        kind = kern.LAW_ADAPTIVE if self.law.kernel_kind == kern.LAW_EXTERNAL else self.law.kernel_kind
+        kern.views(law, kern.LAW).kind[0] = kind
         kern.tick(self._stage_ro, self._m, self._nle, jac, self._zero3, c, law)
         if self.law.kernel_kind == kern.LAW_EXTERNAL:
             kern.errors(self._stage_ro, self._zero3, c)
@@ -241,7 +247,8 @@ class CartesianImpedanceController:
     def reset(self) -> None:
         """Forget targets, counters and the last command; the next tick holds its current pose."""
         self.law.reset()
-        self._c[kern.C_PREV : kern.C_PREV + self._n] = 0.0  # the limiter ramps from zero
+        c = self._buf
+        c.tau_prev[: self._n] = 0.0  # the limiter ramps from zero
         self._counters.reset()
         self._target_obj: object = None
         self._xd: tuple[float, ...] | None = None  # desired position (tuple: its identity marks a new P)
@@ -255,12 +262,11 @@ class CartesianImpedanceController:
         self._reflex = False  # a speed reflex hold is latched (no target may end it yet)
         self._rest = 0.0  # s the speeds have stayed below the rest fraction during a reflex hold
         self._ignored = False  # the last accepted target carried a field the active law ignores
-        c = self._c
-        c[kern.C_SPEED] = c[kern.C_JSPEED] = c[kern.C_BRAKE] = 0.0
-        for i in (kern.C_XD, kern.C_QD, kern.C_VD, kern.C_E, kern.C_DE, kern.C_F, kern.C_LAM):
-            c[i : i + 6] = 0.0
-        c[kern.C_QD + 3] = 1.0
-        c[kern.C_XERR] = 0.0
+        c.speed[0] = c.joint_speed[0] = c.brake[0] = 0.0
+        for v in (c.xd, c.qd, c.vd, c.e, c.de, c.f_c, c.lam):
+            v[:] = 0.0
+        c.qd[3] = 1.0
+        c.x_err[0] = 0.0
         self._stamp = 0.0
         self._tau[:] = 0.0
 
@@ -287,7 +293,7 @@ class CartesianImpedanceController:
             f"{g.max_twist_linear:.2f} m/s and {g.max_twist_angular:.2f} rad/s"
         )
         if self._reflex:
-            ratio = float(max(self._c[kern.C_SPEED], self._c[kern.C_JSPEED]))
+            ratio = float(max(self._buf.speed[0], self._buf.joint_speed[0]))
             text = (
                 f"all speeds below {self._rest_fraction:.0%} of their limits for {self._rest_time:.2f} s "
                 f"(now {ratio:.2f} of a limit, {self._rest:.2f} s so far), then {text}"
@@ -305,14 +311,16 @@ class CartesianImpedanceController:
 
     @property
     def tick_buffer(self) -> np.ndarray:
-        """A read-only view of the compiled tick's buffer (layout `_kernel.C_*`: the target block,
-        ||X_err||, ...), for per-tick observers such as the telemetry recorder."""
+        """A read-only view of the compiled tick's buffer, flat float64 in the layout
+        `_kernel.CONTROLLER` (the target block, ||X_err||, ...: `kern.views(buffer, kern.CONTROLLER)`
+        names its fields, the `_kernel.C_*` offsets index it), for per-tick observers such as the
+        telemetry recorder."""
         return self._c_view
 
     @property
     def x_err(self) -> float:
         """||X_err|| (m) of the last tick, before clipping: what the stiffness law saw."""
-        return float(self._c[kern.C_XERR])
+        return float(self._buf.x_err[0])
 
     @property
     def counters(self) -> SafetyCounters:
@@ -325,16 +333,16 @@ class CartesianImpedanceController:
     # ---------------------------------------------------------------- targets
 
     def _set_target(self, xd: tuple[float, ...], qd: tuple[float, ...], vd: tuple[float, ...]) -> None:
-        """The target the tick tracks (Python copies for the checks, the kernel's in `_c`)."""
+        """The target the tick tracks (Python copies for the checks, the kernel's x_d, q_d, v_d)."""
         self._xd, self._qd, self._vd = xd, qd, vd
-        self._c[kern.C_XD : kern.C_VD + 6] = xd + qd + vd  # contiguous in the layout: one conversion
+        self._target_block[:] = xd + qd + vd  # contiguous in the layout: one conversion
 
     def _hold(self, why: Rejection) -> None:
         self._rejection = why
         self._holding = True
         self._active = self.hold_law
         self._vd = (0.0,) * 6
-        self._c[kern.C_VD : kern.C_VD + 6] = 0.0
+        self._buf.vd[:] = 0.0
 
     def _new_target(self, target: Any, pa: list[float], qa: list[float]) -> None:
         """Check a newly arrived target once; accept it or hold (rare path, not every tick)."""
@@ -415,7 +423,7 @@ class CartesianImpedanceController:
             law.restart(xd_prev)  # from the law's initial state (k_min), after a hold or at start
         self._holding = False
         self._idle = False
-        self._c[kern.C_BRAKE] = 0.0
+        self._buf.brake[0] = 0.0
         self._active = law
         law.on_target(self._xd, k_st, k_full)
 
@@ -446,15 +454,14 @@ class CartesianImpedanceController:
         if blk is None or blk.shape[0] != self._nblk or dq.base is not blk or state.tcp_twist.angular.base is not blk:
             blk = self._staged(state)
         force = self._zero3 if f_ext is None else f_ext.force
-        buf = self._c
         if dt != self._dt:
-            buf[kern.C_DT] = self._dt = dt
+            self._buf.dt[0] = self._dt = dt
         if law.kernel_kind == kern.LAW_EXTERNAL:
             self._python_law_step(law, blk, force, dt)
         elif self._law_skipped:  # the last tick ran a Python law: the compiled step runs again
-            buf[kern.C_SKIPLAW] = 0.0
+            self._buf.skip_law[0] = 0.0
             self._law_skipped = False
-        flags = self._tick(blk, self._m, self._nle, jac, force, buf, law.s)
+        flags = self._tick(blk, self._m, self._nle, jac, force, self._c, law.s)
         if flags:
             count_torque_flags(c, flags)
             if flags & kern.F_NONFINITE and not self._holding:
@@ -485,11 +492,11 @@ class CartesianImpedanceController:
         self._hold(why)
         self._reflex = True
         self._rest = 0.0
-        self._c[kern.C_BRAKE] = 1.0
+        self._buf.brake[0] = 1.0
 
     def _reflex_rest(self, dt: float) -> None:
         """Unlatch the reflex once every speed has stayed below the rest fraction for the rest time."""
-        if max(self._c[kern.C_SPEED], self._c[kern.C_JSPEED]) < self._rest_fraction:
+        if max(self._buf.speed[0], self._buf.joint_speed[0]) < self._rest_fraction:
             self._rest += dt
             if self._rest >= self._rest_time:
                 self._reflex = False  # the brake stays on until a target ends the hold
@@ -511,13 +518,13 @@ class CartesianImpedanceController:
 
     def _python_law_step(self, law: StiffnessLaw, blk: np.ndarray, force: np.ndarray, dt: float) -> None:
         """A law without a compiled step: its Python `update`, on this tick's errors."""
-        buf = self._c
-        f_norm = kern.errors(blk, force, buf)
-        e = buf[kern.C_E : kern.C_E + 6].tolist()
-        de = buf[kern.C_DE : kern.C_DE + 6].tolist()
+        f_norm = kern.errors(blk, force, self._c)
+        c = self._buf
+        e = c.e.tolist()
+        de = c.de.tolist()
         assert self._xd is not None
         law.update(self._xd, e, de, f_norm, dt)
-        buf[kern.C_SKIPLAW] = 1.0
+        c.skip_law[0] = 1.0
         self._law_skipped = True
 
     # ------------------------------------------------------------ diagnostics
@@ -527,13 +534,13 @@ class CartesianImpedanceController:
         law = self._active
         k, d = law.matrices()
         tank = getattr(law, "tank", None)
-        c = self._c
+        c = self._buf
         arrays = [
             k,
             d,
             law.basis(),
-            c[kern.C_E : kern.C_E + 6].copy(),
-            c[kern.C_F : kern.C_F + 6].copy(),
+            c.e.copy(),
+            c.f_c.copy(),
             self._tau.copy(),
         ]
         for a in arrays:

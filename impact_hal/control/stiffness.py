@@ -8,7 +8,8 @@ Three laws, picked by `ControllerConfig.stiffness` through `make_stiffness`:
 - `LearnedStiffness` ("learned"): a policy's predicted `k_st` (carried by the target) mapped
   through the same U Sigma U^T path (eqs. 5-8).
 
-Hot-path contract. A law's state is the float64 array `s` (layout `_kernel.L_*`); the built-in
+Hot-path contract. A law's state is the float64 array `s`, a record with named fields (layout
+`_kernel.LAW`; `state` names them: `law.state.k_st`, `law.state.kd`); the built-in
 laws' per-tick step (`_kernel.law_step`) runs inside the controller's compiled tick, and their
 `update(xd, e, de, f_norm, dt)` runs the same step from Python. The tick then reads the
 *modal* gains when `modal` is True:
@@ -87,10 +88,11 @@ def orthonormal_basis(p: Vec3, u2_prev: Vec3, u3_prev: Vec3) -> tuple[tuple[floa
     """(u2, u3) completing the unit vector `p` to a right-handed orthonormal basis [p, u2, u3],
     chosen as close as possible to the previous (u2, u3), so the basis moves continuously."""
     ls = np.zeros(kern.LAW_SIZE)
-    ls[kern.L_U2 : kern.L_U2 + 3] = u2_prev
-    ls[kern.L_U3 : kern.L_U3 + 3] = u3_prev
+    law = kern.views(ls, kern.LAW)
+    law.u2[:] = u2_prev
+    law.u3[:] = u3_prev
     kern.basis_update(ls, float(p[0]), float(p[1]), float(p[2]))
-    return tuple(ls[kern.L_U2 : kern.L_U2 + 3].tolist()), tuple(ls[kern.L_U3 : kern.L_U3 + 3].tolist())
+    return tuple(law.u2.tolist()), tuple(law.u3.tolist())
 
 
 def damping_from_stiffness(k: np.ndarray, zeta: float) -> np.ndarray:
@@ -99,7 +101,10 @@ def damping_from_stiffness(k: np.ndarray, zeta: float) -> np.ndarray:
     return (v * (2.0 * zeta * np.sqrt(np.clip(w, 0.0, None)))) @ v.T
 
 
-def _scalar(i: int, doc: str) -> Any:
+def _scalar(name: str, doc: str) -> Any:
+    """A property for the scalar field `name` of the law's state (`_kernel.LAW`)."""
+    i = kern.offset(kern.LAW, name)
+
     def get(self: StiffnessLaw) -> float:
         return float(self.s[i])
 
@@ -109,7 +114,10 @@ def _scalar(i: int, doc: str) -> Any:
     return property(get, set_, doc=doc)
 
 
-def _vec3(i: int, doc: str) -> Any:
+def _vec3(name: str, doc: str) -> Any:
+    """A property for the 3-vector field `name` of the law's state (`_kernel.LAW`), as a tuple."""
+    i = kern.offset(kern.LAW, name)
+
     def get(self: StiffnessLaw) -> tuple[float, ...]:
         return tuple(self.s[i : i + 3].tolist())
 
@@ -122,9 +130,10 @@ def _vec3(i: int, doc: str) -> Any:
 class StiffnessLaw(abc.ABC):
     """Strategy interface (see the module docstring for the hot-path contract).
 
-    A law's state lives in `s`, a float64 array in the layout of `impact_hal.control._kernel`
-    (`L_*`), which the compiled tick reads and, for the built-in laws, updates; the attributes
-    below are views of it. A law written in Python (a subclass that implements `update` and sets
+    A law's state lives in `s`, a flat float64 array in the record layout `_kernel.LAW`, which the
+    compiled tick reads and, for the built-in laws, updates; `state` holds numpy views of its
+    fields by name (`state.k_st[0]`, `state.p`, `state.kd`), and the attributes below read and
+    write the same fields. A law written in Python (a subclass that implements `update` and sets
     these attributes) keeps `kernel_kind = LAW_EXTERNAL`: the controller then calls its `update`
     every tick before the compiled rest of the tick.
     """
@@ -134,24 +143,25 @@ class StiffnessLaw(abc.ABC):
     uses_k_st: ClassVar[bool] = False  # reads a target's k_st (else a k_st it carries is counted as ignored)
     uses_stiffness: ClassVar[bool] = False  # reads a target's full 6x6 K (else counted as ignored)
 
-    k_st = _scalar(kern.L_KST, "the stiffness along the motion direction (N/m)")
-    k_par = _scalar(kern.L_KPAR, "modal gain along p (N/m)")
-    k_perp = _scalar(kern.L_KPERP, "modal gain orthogonal to p (N/m)")
-    d_par = _scalar(kern.L_DPAR, "modal damping along p (Ns/m)")
-    d_perp = _scalar(kern.L_DPERP, "modal damping orthogonal to p (Ns/m)")
-    k_rot = _scalar(kern.L_KROT, "rotational stiffness (Nm/rad)")
-    d_rot = _scalar(kern.L_DROT, "rotational damping (Nms/rad)")
-    p = _vec3(kern.L_P, "the motion direction, U's first column")
-    u2 = _vec3(kern.L_U2, "U's second column")
-    u3 = _vec3(kern.L_U3, "U's third column")
+    k_st = _scalar("k_st", "the stiffness along the motion direction (N/m)")
+    k_par = _scalar("k_par", "modal gain along p (N/m)")
+    k_perp = _scalar("k_perp", "modal gain orthogonal to p (N/m)")
+    d_par = _scalar("d_par", "modal damping along p (Ns/m)")
+    d_perp = _scalar("d_perp", "modal damping orthogonal to p (Ns/m)")
+    k_rot = _scalar("k_rot", "rotational stiffness (Nm/rad)")
+    d_rot = _scalar("d_rot", "rotational damping (Nms/rad)")
+    p = _vec3("p", "the motion direction, U's first column")
+    u2 = _vec3("u2", "U's second column")
+    u3 = _vec3("u3", "U's third column")
 
     def __init__(self, k_min: float, k_rot: float, zeta: float) -> None:
         self.s = np.zeros(kern.LAW_SIZE)
-        self.s[kern.L_KIND] = self.kernel_kind
-        self.s[kern.L_MODAL] = 1.0
+        self.state = kern.views(self.s, kern.LAW)
+        self.state.kind[0] = self.kernel_kind
+        self.state.modal[0] = 1.0
         self.k_min = float(k_min)
         self.zeta = float(zeta)
-        self.s[kern.L_TWOZETA] = 2.0 * zeta
+        self.state.two_zeta[0] = 2.0 * zeta
         self.k_rot = float(k_rot)
         self.d_rot = 2.0 * zeta * math.sqrt(k_rot)
         self.d_min = 2.0 * zeta * math.sqrt(k_min)
@@ -159,22 +169,22 @@ class StiffnessLaw(abc.ABC):
         self.u2 = (0.0, 1.0, 0.0)
         self.u3 = (0.0, 0.0, 1.0)
 
-    k_min = _scalar(kern.L_KMIN, "the lower stiffness bound (N/m)")
-    d_min = _scalar(kern.L_DMIN, "the damping at k_min")
+    k_min = _scalar("k_min", "the lower stiffness bound (N/m)")
+    d_min = _scalar("d_min", "the damping at k_min")
 
     @property
     def modal(self) -> bool:
         """True: the gains are the modal ones; False: `kd` holds [K_c | D_c]."""
-        return bool(self.s[kern.L_MODAL])
+        return bool(self.state.modal[0])
 
     @modal.setter
     def modal(self, value: bool) -> None:
-        self.s[kern.L_MODAL] = 1.0 if value else 0.0
+        self.state.modal[0] = 1.0 if value else 0.0
 
     @property
     def kd(self) -> np.ndarray:
         """[K_c | D_c] (6x12), current when `modal` is False: a writable view of `s`."""
-        return self.s[kern.L_KD : kern.L_KD + 72].reshape(6, 12)
+        return self.state.kd
 
     @abc.abstractmethod
     def reset(self) -> None:
@@ -198,7 +208,8 @@ class StiffnessLaw(abc.ABC):
 
     def basis(self) -> np.ndarray:
         """U = [p, u2, u3] as a 3x3 matrix (columns)."""
-        return self.s[kern.L_P : kern.L_P + 9].reshape(3, 3).T.copy()
+        st = self.state
+        return np.stack((st.p, st.u2, st.u3), axis=1)
 
     def matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """K_c and D_c (6x6). Modal laws: translational blocks U Sigma_k U^T and U Sigma_d U^T."""
@@ -248,9 +259,9 @@ class _DirectionalLaw(StiffnessLaw):
     its state then lives inside this law's `s` (the tank is bound to a view of it).
     """
 
-    k_max = _scalar(kern.L_KMAX, "the upper stiffness bound (N/m)")
-    min_step = _scalar(kern.L_MINSTEP, "|P| (m) below which the last direction is kept")
-    window = _vec3(kern.L_WIN, "direction='window': the windowed displacement W (m)")
+    k_max = _scalar("k_max", "the upper stiffness bound (N/m)")
+    min_step = _scalar("min_step", "|P| (m) below which the last direction is kept")
+    window = _vec3("window", "direction='window': the windowed displacement W (m)")
 
     def __init__(
         self,
@@ -271,28 +282,29 @@ class _DirectionalLaw(StiffnessLaw):
             raise ValueError(f"direction_window must be a finite number > 0 (s), got {direction_window!r}")
         if tangential_force is not None and not 0.0 < tangential_force < math.inf:
             raise ValueError(f"tangential_force must be a finite number > 0 (N) or None, got {tangential_force!r}")
-        self.s[kern.L_DIRMODE] = _mode(DIRECTION_MODES, "direction", direction)
+        st = self.state
+        st.dir_mode[0] = _mode(DIRECTION_MODES, "direction", direction)
         self.direction = direction
         self.direction_window = float(direction_window)
-        self.s[kern.L_DIRT] = self.direction_window
+        st.dir_t[0] = self.direction_window
         self.tangential_force = None if tangential_force is None else float(tangential_force)
-        self.s[kern.L_TANGTH] = 0.0 if tangential_force is None else float(tangential_force)
+        st.tang_th[0] = 0.0 if tangential_force is None else float(tangential_force)
         self.k_max = float(k_max)
         self.min_step = float(min_step)
         self.tank = tank
         if tank is not None:
-            tank.bind(self.s, kern.L_TANK)
-            self.s[kern.L_HAS_TANK] = 1.0
+            tank.bind(self.s, kern.offset(kern.LAW, "tank"))
+            st.has_tank[0] = 1.0
         self.reset()
 
     def reset(self) -> None:
-        s = self.s
-        s[kern.L_KST] = s[kern.L_KPAR] = s[kern.L_KPERP] = s[kern.L_KMIN]
-        s[kern.L_DPAR] = s[kern.L_DPERP] = s[kern.L_DMIN]
-        s[kern.L_HAS_XDP] = 0.0
-        if not np.all(np.isfinite(s[kern.L_P : kern.L_P + 9])):  # a corrupted basis is never kept
-            self.p, self.u2, self.u3 = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)
-        s[kern.L_WIN : kern.L_WIN + 3] = 0.0
+        st = self.state
+        st.k_st[0] = st.k_par[0] = st.k_perp[0] = st.k_min[0]
+        st.d_par[0] = st.d_perp[0] = st.d_min[0]
+        st.has_xd_prev[0] = 0.0
+        if not (np.isfinite(st.p).all() and np.isfinite(st.u2).all() and np.isfinite(st.u3).all()):
+            self.p, self.u2, self.u3 = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)  # a corrupted basis
+        st.window[:] = 0.0
         if self.tank is not None:
             self.tank.reset()
 
@@ -303,8 +315,8 @@ class _DirectionalLaw(StiffnessLaw):
         if self.tank is not None and energy is not None:
             self.tank.energy = energy
         if xd_prev is not None:
-            self.s[kern.L_XDP : kern.L_XDP + 3] = xd_prev
-            self.s[kern.L_HAS_XDP] = 1.0
+            self.state.xd_prev[:] = xd_prev
+            self.state.has_xd_prev[0] = 1.0
 
     def update(self, xd: Vec3, e: Vec3, de: Vec3, f_norm: float, dt: float, force: Vec3 | None = None) -> None:
         """The public Python path: non-finite input raises ValueError and changes nothing (the
@@ -338,11 +350,11 @@ class SelfTuningStiffness(_DirectionalLaw):
     name = "adaptive"
     kernel_kind = kern.LAW_ADAPTIVE
 
-    alpha = _scalar(kern.L_ALPHA, "Algorithm 1's alpha")
-    x_err_th = _scalar(kern.L_XTH, "Algorithm 1's X_err_th (m)")
-    f_dot_th = _scalar(kern.L_FTH, "Algorithm 1's F_dot_th (N/s)")
-    f_dot = _scalar(kern.L_FDOT, "the last tick's force drop rate (N/s)")
-    x_err = _scalar(kern.L_XERR, "the last tick's ||X_err|| (m), or |p . X_err| with x_err_norm='along_motion'")
+    alpha = _scalar("alpha", "Algorithm 1's alpha")
+    x_err_th = _scalar("x_err_th", "Algorithm 1's X_err_th (m)")
+    f_dot_th = _scalar("f_dot_th", "Algorithm 1's F_dot_th (N/s)")
+    f_dot = _scalar("f_dot", "the last tick's force drop rate (N/s)")
+    x_err = _scalar("x_err", "the last tick's ||X_err|| (m), or |p . X_err| with x_err_norm='along_motion'")
 
     def __init__(
         self,
@@ -366,18 +378,19 @@ class SelfTuningStiffness(_DirectionalLaw):
         err_mode = _mode(X_ERR_MODES, "x_err_norm", x_err_norm)
         super().__init__(k_min, k_max, k_rot, zeta, min_step, tank, direction, direction_window, tangential_force)
         self.x_err_norm = x_err_norm
-        self.s[kern.L_ERRMODE] = err_mode
+        self.state.err_mode[0] = err_mode
         self.alpha = float(alpha)
         self.x_err_th = float(x_err_th)
         self.f_dot_th = float(f_dot_th)
         self.force_filter_hz = force_filter_hz
-        self.s[kern.L_FHZ] = 0.0 if force_filter_hz is None else float(force_filter_hz)
+        self.state.f_hz[0] = 0.0 if force_filter_hz is None else float(force_filter_hz)
 
     def reset(self) -> None:
         super().reset()
-        self.s[kern.L_HAS_FPREV] = 0.0
-        self.s[kern.L_FDOT] = 0.0
-        self.s[kern.L_XERR] = 0.0
+        st = self.state
+        st.has_f_prev[0] = 0.0
+        st.f_dot[0] = 0.0
+        st.x_err[0] = 0.0
 
 
 class LearnedStiffness(_DirectionalLaw):
@@ -411,7 +424,7 @@ class LearnedStiffness(_DirectionalLaw):
     def reset(self) -> None:
         super().reset()
         self.modal = True
-        self.s[kern.L_KCMD] = self.s[kern.L_KMIN]
+        self.state.k_cmd[0] = self.state.k_min[0]
 
     def on_target(self, position: Vec3, k_st: float | None, stiffness: np.ndarray | None) -> None:
         if stiffness is not None:
@@ -422,7 +435,7 @@ class LearnedStiffness(_DirectionalLaw):
             return
         self.modal = True
         if k_st is not None and math.isfinite(k_st):
-            self.s[kern.L_KCMD] = min(self.k_max, max(self.k_min, float(k_st)))
+            self.state.k_cmd[0] = min(self.k_max, max(self.k_min, float(k_st)))
 
 
 class FixedStiffness(StiffnessLaw):
