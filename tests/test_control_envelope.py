@@ -118,6 +118,17 @@ def test_full_stiffness_must_be_symmetric_psd():
     assert c.target_stiffness == 2 and c.targets_rejected == 2
 
 
+def test_absurd_finite_stiffness_is_rejected_not_raised():
+    """Found by `impact bench safety`'s fuzz: entries near the float limit overflow K + K^T and
+    LAPACK does not converge; that raised out of the control loop and stopped the node."""
+    ctl = controller(stiffness="learned")
+    ctl.compute(home_state(), target(0.01), Wrench(), DT)
+    for bad in (np.full((6, 6), 1e300), np.eye(6) * 1e13):
+        tau = ctl.compute(home_state(), raw(0.01, stiffness=bad.ravel().tolist()), Wrench(), DT)
+        assert np.all(np.isfinite(tau)) and ctl.holding and ctl.diagnostics().rejection == "STIFFNESS"
+    assert ctl.counters.target_stiffness == 2
+
+
 def test_huge_stiffness_is_clamped_to_the_bounds_and_counted():
     ctl = controller(stiffness="learned")
     ctl.compute(home_state(), target(0.01, stiffness=1e9 * np.eye(6)), Wrench(), DT)
@@ -380,3 +391,21 @@ def test_seed22_wipe_runaway_is_stopped_by_the_joint_speed_reflex():
     with robot:
         run_episode(robot, "adaptive", "wipe", 22, safety=cfg.safety, controller_config=cfg.controller, on_tick=on_tick)
     assert peak["v"] < 1.0 and peak["dq"] < 4.0
+
+
+def test_a_target_that_breaks_a_check_is_refused_not_raised(monkeypatch: pytest.MonkeyPatch):
+    """Belt and braces: any exception while checking a new target refuses it and holds."""
+    import impact_hal.control.impedance as imp
+
+    ctl = controller(stiffness="learned")
+    ctl.compute(home_state(), target(0.01), Wrench(), DT)
+
+    def broken(*_a, **_k):
+        raise FloatingPointError("a check that fails on this input")
+
+    monkeypatch.setattr(imp, "check_stiffness", broken)
+    tau = ctl.compute(home_state(), raw(0.01, stiffness=np.eye(6).ravel().tolist()), Wrench(), DT)
+    assert np.all(np.isfinite(tau)) and ctl.holding and ctl.diagnostics().rejection == "INVALID"
+    assert ctl.counters.target_invalid == 1
+    ctl.compute(home_state(), target(0.01), Wrench(), DT)  # the next good target resumes
+    assert not ctl.holding

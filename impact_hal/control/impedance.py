@@ -433,7 +433,14 @@ class CartesianImpedanceController:
         """One control tick: the torque command (gravity excluded) for `state` and `target`."""
         if target is not self._target_obj:
             pose = state.tcp_pose
-            self._new_target(target, pose.position.tolist(), pose.quaternion.tolist())
+            try:
+                self._new_target(target, pose.position.tolist(), pose.quaternion.tolist())
+            except Exception:  # whatever a target holds, a check that fails on it refuses it: never the loop
+                self._target_obj = target
+                self._counters.target_invalid += 1
+                if self._xd is None:
+                    self._set_target(tuple(pose.position.tolist()), tuple(pose.quaternion.tolist()), self._vd)
+                self._hold(Rejection.INVALID)
         if self._xd is None:  # no target yet: hold the first pose seen
             pose = state.tcp_pose
             self._set_target(tuple(pose.position.tolist()), tuple(pose.quaternion.tolist()), self._vd)

@@ -193,13 +193,24 @@ def clip_twist(twist: list[float], max_linear: float, max_angular: float) -> boo
     return clip_error(twist, max_linear, max_angular, "norm")
 
 
+MAX_STIFFNESS_ENTRY = 1e12  # |K_ij| above this is no physical stiffness (steel contact is ~1e9 N/m): rejected
+
+
 def check_stiffness(k: np.ndarray, tol: float) -> bool:
     """True if the 6x6 `k` (finite) is symmetric (max |K - K^T| <= tol max(1, max |K|)) and
-    positive semi-definite (smallest eigenvalue >= -tol max(1, max |K|))."""
-    scale = tol * max(1.0, float(np.abs(k).max()))
+    positive semi-definite (smallest eigenvalue >= -tol max(1, max |K|)), with no entry beyond
+    `MAX_STIFFNESS_ENTRY`. Entries near the float limit would overflow K + K^T, and LAPACK may
+    not converge on them: such a K is refused, never allowed to raise into the control loop."""
+    peak = float(np.abs(k).max())
+    if not peak <= MAX_STIFFNESS_ENTRY:
+        return False
+    scale = tol * max(1.0, peak)
     if float(np.abs(k - k.T).max()) > scale:
         return False
-    return float(np.linalg.eigvalsh(0.5 * (k + k.T)).min()) >= -scale
+    try:
+        return float(np.linalg.eigvalsh(0.5 * (k + k.T)).min()) >= -scale
+    except np.linalg.LinAlgError:
+        return False
 
 
 def clamp_stiffness(k: np.ndarray, k_trans_max: float, k_rot_max: float) -> tuple[np.ndarray, bool]:
