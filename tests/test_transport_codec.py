@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from test_transport_util import any_message, same, sample_arm, sample_observation, sample_target
 
 from impact_hal.errors import ValidationError
-from impact_hal.transport import codec
+from impact_hal.transport import codec, messages
 from impact_hal.transport.codec import HEADER_SIZE, MAGIC, TypeId, decode, decode_with_header, encode, read_header
 from impact_hal.transport.errors import DecodeError
 from impact_hal.transport.messages import (
@@ -343,7 +343,8 @@ def test_valid_hot_messages_decode_without_the_constructors(monkeypatch: pytest.
 
     from impact_hal.types import GripperCommand, GripperState, Wrench
 
-    names = [n for n in CASES if n.split("_")[0] in ("pose", "twist", "wrench", "arm", "gripper", "robot")]
+    prefixes = ("pose", "twist", "wrench", "arm", "gripper", "robot", "controller")
+    names = [n for n in CASES if n.split("_")[0] in prefixes]
     names += [n for n in CASES if n.startswith("impedance_target") and "stiffness" not in n]
     msgs = [CASES[n]() for n in names]
     msgs += [
@@ -352,6 +353,9 @@ def test_valid_hot_messages_decode_without_the_constructors(monkeypatch: pytest.
         GripperCommand(0.0, 0.5, 0.25),
         GripperState(0.0, -1.0, 0.0, False, 0.0),
         Wrench(np.array([1e150, 0.0, 0.0])),
+        messages.ControllerDiagnostics(
+            0.0, 0.0, np.zeros((6, 6)), np.zeros(6), np.zeros(6), 0.0, messages.Fault(messages.FAULT_MASK), True
+        ),
     ]
     data = [encode(m) for m in msgs]
 
@@ -362,4 +366,45 @@ def test_valid_hot_messages_decode_without_the_constructors(monkeypatch: pytest.
         monkeypatch.setattr(cls, "__init__", refuse)
     for m, d in zip(msgs, data, strict=True):
         assert same(decode(d), m), m
-    assert len(names) == 14  # every golden case of the fast-path types
+    assert len(names) == 16  # every golden case of the fast-path types
+
+
+def test_both_paths_decode_every_golden_message_alike() -> None:
+    """The layouts are written once and walked by both kits: on every golden message (each type and
+    flag combination) the fast path and the constructors return the same message."""
+    from test_wire_golden import CASES
+
+    for name, build in CASES.items():
+        data = encode(build())
+        with _fast_path(False):
+            slow = decode(data)
+        assert same(decode(data), slow), name
+        assert same(slow, build()), name
+
+
+@pytest.mark.parametrize(
+    ("target_age", "faults", "outcome"),
+    [
+        (math.inf, 0, "ok"),  # +inf before the first target: the block check fails, the constructors accept
+        (0.25, 1 << 31, "invalid"),  # an unknown fault bit: the fast path defers, the constructor rejects
+        (-0.5, 0, "invalid"),  # a negative age
+        (math.nan, 0, "invalid"),
+        (-math.inf, 0, "invalid"),
+    ],
+)
+def test_diagnostics_values_the_fast_path_defers(target_age: float, faults: int, outcome: str) -> None:
+    good = messages.ControllerDiagnostics(
+        1.0, 600.0, np.eye(6), np.zeros(6), np.zeros(6), 0.25, messages.Fault.NONE, False
+    )
+    data = bytearray(encode(good))
+    struct.pack_into("<I", data, HEADER_SIZE, faults)
+    struct.pack_into("<d", data, HEADER_SIZE + 16, target_age)  # after faults (u32 x2) and k_st
+    for fast in (True, False):
+        with _fast_path(fast):
+            if outcome == "ok":
+                back = decode(bytes(data), messages.ControllerDiagnostics)
+                assert back.target_age == target_age and back.faults is messages.Fault.NONE
+            else:
+                with pytest.raises(DecodeError) as info:
+                    decode(bytes(data), messages.ControllerDiagnostics)
+                assert info.value.reason == outcome

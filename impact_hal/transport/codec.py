@@ -25,9 +25,11 @@ import numpy as np
 from impact_hal.errors import ValidationError
 from impact_hal.transport.errors import DecodeError
 from impact_hal.transport.messages import (
+    FAULT_MASK,
     CommandClaim,
     ControllerDiagnostics,
     EpisodeEvent,
+    Fault,
     Health,
     RobotObservation,
 )
@@ -218,15 +220,17 @@ def _enc_wrench(m: Wrench) -> Encoded:
     return 0, m.stamp, _pack(np.concatenate((m.force, m.torque)))
 
 
-def _arm_floats(m: ArmState) -> list[np.ndarray]:
+def _arm_block(m: ArmState) -> tuple[bytes, list[Any]]:
+    """The ArmState prefix (dof, reserved) and its float parts, shared by ArmState and RobotObservation."""
+    if m.dof > MAX_DOF:
+        raise ValidationError(f"ArmState: at most {MAX_DOF} joints on the wire, got {m.dof}")
     p, t = m.tcp_pose, m.tcp_twist
-    return [m.q, m.dq, m.tau, p.position, p.quaternion, t.linear, t.angular]
+    return _U32X2.pack(m.dof, 0), [m.q, m.dq, m.tau, p.position, p.quaternion, t.linear, t.angular]
 
 
 def _enc_arm(m: ArmState) -> Encoded:
-    if m.dof > MAX_DOF:
-        raise ValidationError(f"ArmState: at most {MAX_DOF} joints on the wire, got {m.dof}")
-    return 0, m.stamp, _U32X2.pack(m.dof, 0) + _pack(np.concatenate(_arm_floats(m)))
+    head, parts = _arm_block(m)
+    return 0, m.stamp, head + _pack(np.concatenate(parts))
 
 
 def _enc_gripper_state(m: GripperState) -> Encoded:
@@ -271,16 +275,15 @@ def _enc_target(m: ImpedanceTarget) -> Encoded:
 
 
 def _enc_observation(m: RobotObservation) -> Encoded:
-    if m.arm.dof > MAX_DOF:
-        raise ValidationError(f"ArmState: at most {MAX_DOF} joints on the wire, got {m.arm.dof}")
+    head, parts = _arm_block(m.arm)
     w = m.wrench
-    parts = [*_arm_floats(m.arm), w.force, w.torque, (w.stamp,)]
+    parts += [w.force, w.torque, (w.stamp,)]
     flags = 0
     g = m.gripper
     if g is not None:
         flags |= OBS_GRIPPER | (OBS_OBJECT_DETECTED if g.object_detected else 0)
         parts.append((g.width, g.velocity, g.force, g.stamp))
-    return flags, m.arm.stamp, _U32X2.pack(m.arm.dof, 0) + _pack(np.concatenate(parts))
+    return flags, m.arm.stamp, head + _pack(np.concatenate(parts))
 
 
 def _enc_diagnostics(m: ControllerDiagnostics) -> Encoded:
@@ -308,16 +311,21 @@ def _enc_claim(m: CommandClaim) -> Encoded:
     return 0, m.stamp, _CLAIM.pack(int(m.kind), len(node), 0, 0) + node
 
 
-# --------------------------------------------------------------------------- fast construction
+# --------------------------------------------------------------------------- building messages from floats
 # The type constructors validate field by field, which puts a 7-DoF ArmState decode near
 # 100 us on a loaded 2-core machine. For the hot types the codec first tries a stricter check
 # of the whole float block at once: the sum of squares is finite (so every element is finite
 # and below ~1e154, which implies every per-field check of `impact_hal.types`), quaternions
-# are unit within QUAT_NORM_TOL, widths >= 0, k_st > 0. If it passes, the frozen dataclasses
+# are unit within QUAT_NORM_TOL, widths >= 0, a target's k_st > 0, a diagnostics' k_st and
+# target_age >= 0 and its fault bits known. If it passes, the frozen dataclasses
 # are built directly; if anything fails (`_SlowPathError`), the constructors decode the same bytes and
 # decide, so the codec accepts and rejects exactly what the constructors do. `_FAST` is off if
 # the dataclass fields ever differ from `_FAST_FIELDS`; tests/test_transport_codec.py fuzzes
 # both paths against each other.
+#
+# Each layout (where a field sits in the float block) is written once, in `_Constructors` and the
+# `_msg_*` builders; the two paths differ only in the kit they pass: `_Constructors` (the
+# constructors decide) or `_Direct` (the fast checks decide, else `_SlowPathError`).
 
 _FAST_FIELDS: dict[type, tuple[str, ...]] = {
     Pose: ("position", "quaternion"),
@@ -328,6 +336,7 @@ _FAST_FIELDS: dict[type, tuple[str, ...]] = {
     GripperCommand: ("width", "speed", "force"),
     ImpedanceTarget: ("pose", "stamp", "twist", "gripper", "k_st", "stiffness"),
     RobotObservation: ("arm", "wrench", "gripper"),
+    ControllerDiagnostics: ("stamp", "k_st", "stiffness", "force", "pose_error", "target_age", "faults", "holding"),
 }
 _LITTLE_ENDIAN = sys.byteorder == "little"
 
@@ -353,12 +362,106 @@ class _SlowPathError(Exception):
     """The fast check did not pass: decode with the constructors instead."""
 
 
-def _new(cls: type[T], *values: Any) -> T:
-    """Build a frozen dataclass from already-validated values (field order of `_FAST_FIELDS`)."""
-    obj = _object_new(cls)
-    for setter, value in zip(_SETTERS[cls], values):  # noqa: B905 - arity fixed by the callers
-        setter(obj, value)
-    return obj
+class _Constructors:
+    """Builds messages out of a float block through the type constructors, which validate every
+    field: the reference path. The layout of the shared blocks (pose, twist, wrench, arm state)
+    is written here once; `_Direct` changes only how a value is checked and built. (Plain methods,
+    not static ones: they are the cheapest to call on the hot path.)"""
+
+    __slots__ = ()
+
+    def new(self, cls: type[T], *values: Any) -> T:
+        """The constructor, positional (in the field order of `_FAST_FIELDS`)."""
+        return cls(*values)
+
+    def unit(self, q: np.ndarray) -> np.ndarray:
+        return q
+
+    def nonneg(self, x: float) -> float:
+        return x
+
+    def k_st(self, k_st: float) -> float:
+        if math.isnan(k_st):
+            raise DecodeError("invalid", "ImpedanceTarget.k_st is NaN")
+        return k_st
+
+    def stiffness(self, v: np.ndarray, i: int) -> np.ndarray:
+        return v[i : i + 36].reshape(6, 6)
+
+    def faults(self, bits: int) -> int | Fault:
+        return bits
+
+    def gripper_state(self, width: float, velocity: float, force: float, detected: bool, stamp: float) -> GripperState:
+        return GripperState(width, velocity, force, detected, stamp)
+
+    def gripper_command(self, width: float, speed: float, force: float) -> GripperCommand:
+        return GripperCommand(width, speed, force)
+
+    def pose(self, v: np.ndarray, i: int) -> Pose:
+        """position xyz, quaternion xyzw at v[i : i + 7]."""
+        return self.new(Pose, v[i : i + 3], self.unit(v[i + 3 : i + 7]))
+
+    def twist(self, v: np.ndarray, i: int) -> Twist:
+        """linear, angular at v[i : i + 6]."""
+        return self.new(Twist, v[i : i + 3], v[i + 3 : i + 6])
+
+    def wrench(self, v: np.ndarray, i: int, stamp: float) -> Wrench:
+        """force, torque at v[i : i + 6]."""
+        return self.new(Wrench, v[i : i + 3], v[i + 3 : i + 6], stamp)
+
+    def arm(self, v: np.ndarray, dof: int, stamp: float) -> ArmState:
+        """The ArmState block: q, dq, tau (dof each), TCP pose (7), TCP twist (6)."""
+        a = 3 * dof
+        return self.new(
+            ArmState, v[:dof], v[dof : 2 * dof], v[2 * dof : a], self.pose(v, a), self.twist(v, a + 7), stamp
+        )
+
+
+class _Direct(_Constructors):
+    """Builds the same layouts directly from a block that passed `_block`; any value the
+    constructors might reject is a `_SlowPathError` instead (see above)."""
+
+    __slots__ = ()
+
+    def new(self, cls: type[T], *values: Any) -> T:
+        """A frozen dataclass from already-validated values (field order of `_FAST_FIELDS`)."""
+        obj = _object_new(cls)
+        for setter, value in zip(_SETTERS[cls], values):  # noqa: B905 - arity fixed by the callers
+            setter(obj, value)
+        return obj
+
+    def unit(self, q: np.ndarray) -> np.ndarray:
+        if abs(math.hypot(*q.tolist()) - 1.0) > QUAT_NORM_TOL:
+            raise _SlowPathError
+        return q
+
+    def nonneg(self, x: float) -> float:
+        if x < 0.0:
+            raise _SlowPathError
+        return x
+
+    def k_st(self, k_st: float) -> float:
+        if k_st <= 0.0:
+            raise _SlowPathError
+        return k_st
+
+    def stiffness(self, v: np.ndarray, i: int) -> np.ndarray:
+        raise _SlowPathError  # the PSD check of a 6x6 matrix stays with the constructor (`_dec_target`)
+
+    def faults(self, bits: int) -> int | Fault:
+        if bits & ~FAULT_MASK:
+            raise _SlowPathError
+        return Fault(bits)
+
+    def gripper_state(self, width: float, velocity: float, force: float, detected: bool, stamp: float) -> GripperState:
+        if width < 0.0:
+            raise _SlowPathError
+        return self.new(GripperState, width, velocity, force, detected, stamp)
+
+    def gripper_command(self, width: float, speed: float, force: float) -> GripperCommand:
+        if width < 0.0 or speed < 0.0 or force < 0.0:
+            raise _SlowPathError
+        return self.new(GripperCommand, width, speed, force)
 
 
 def _block(r: _Reader, n: int, what: str) -> np.ndarray:
@@ -372,176 +475,133 @@ def _block(r: _Reader, n: int, what: str) -> np.ndarray:
     return v
 
 
-def _pose_at(v: np.ndarray, i: int) -> Pose:
-    q = v[i + 3 : i + 7]
-    if abs(math.hypot(*q.tolist()) - 1.0) > QUAT_NORM_TOL:
-        raise _SlowPathError
-    return _new(Pose, v[i : i + 3], q)
+_CONSTRUCTORS = _Constructors()
+_DIRECT = _Direct()
+_Build = Callable[..., Any]  # (kit, float block, *args) -> message
 
 
-def _nonneg(x: float) -> float:
-    if x < 0.0:
-        raise _SlowPathError
-    return x
+def _floats(r: _Reader, n: int, what: str, build: _Build, *args: Any) -> Any:
+    """Check that exactly n float64s remain, read them and `build` the message: with `_DIRECT`
+    where the fast checks pass (on `_SlowPathError`, or numpy's overflow warning raised as an error
+    where warnings are errors, the reader rewinds), else with `_CONSTRUCTORS`, which decide."""
+    _expect_len(r, 8 * n, what)
+    if _FAST:
+        pos = r.pos
+        try:
+            return build(_DIRECT, _block(r, n, what), *args)
+        except (_SlowPathError, RuntimeWarning):
+            r.pos = pos
+    return build(_CONSTRUCTORS, r.f64(n, what), *args)
 
 
-def _fast_pose(r: _Reader, flags: int, stamp: float) -> Pose:
-    return _pose_at(_block(r, 7, "Pose"), 0)
+def _constructed(r: _Reader, n: int, what: str, build: _Build, *args: Any) -> Any:
+    """`_floats` without the fast try: for messages the fast checks would only defer (a full
+    stiffness matrix, whose PSD check stays with the constructor) or that are not hot."""
+    _expect_len(r, 8 * n, what)
+    return build(_CONSTRUCTORS, r.f64(n, what), *args)
 
 
-def _fast_twist(r: _Reader, flags: int, stamp: float) -> Twist:
-    v = _block(r, 6, "Twist")
-    return _new(Twist, v[:3], v[3:6])
+def _msg_arm(kit: _Constructors, v: np.ndarray, dof: int, stamp: float) -> ArmState:
+    return kit.arm(v, dof, stamp)
 
 
-def _fast_wrench(r: _Reader, flags: int, stamp: float) -> Wrench:
-    v = _block(r, 6, "Wrench")
-    return _new(Wrench, v[:3], v[3:6], stamp)
+def _msg_teleop(kit: _Constructors, v: np.ndarray, flags: int, stamp: float) -> TeleopSample:
+    """Pose (7), trigger. Built with `_CONSTRUCTORS` only (no fast path: device rate)."""
+    return TeleopSample(
+        kit.pose(v, 0),
+        bool(flags & TELEOP_CLUTCH),
+        float(v[7]),
+        stamp,
+        retain=bool(flags & TELEOP_RETAIN),
+        discard=bool(flags & TELEOP_DISCARD),
+    )
 
 
-def _fast_gripper_state(r: _Reader, flags: int, stamp: float) -> GripperState:
-    w, vel, f = _block(r, 3, "GripperState").tolist()
-    return _new(GripperState, _nonneg(w), vel, f, bool(flags & GRIPPER_OBJECT_DETECTED), stamp)
-
-
-def _fast_gripper_command(r: _Reader, flags: int, stamp: float) -> GripperCommand:
-    w, sp, f = _block(r, 3, "GripperCommand").tolist()
-    return _new(GripperCommand, _nonneg(w), _nonneg(sp), _nonneg(f))
-
-
-def _fast_arm(r: _Reader, stamp: float, dof: int, extra: int, what: str) -> tuple[ArmState, np.ndarray]:
-    a = 3 * dof
-    v = _block(r, a + 13 + extra, what)
-    pose = _pose_at(v, a)
-    twist = _new(Twist, v[a + 7 : a + 10], v[a + 10 : a + 13])
-    return _new(ArmState, v[:dof], v[dof : 2 * dof], v[2 * dof : a], pose, twist, stamp), v[a + 13 :]
-
-
-def _fast_target(r: _Reader, flags: int, stamp: float) -> ImpedanceTarget:
-    if flags & TARGET_STIFFNESS:
-        raise _SlowPathError  # the PSD check of a 6x6 matrix stays with the constructor
-    v = _block(r, (r.end - r.pos) // 8, "ImpedanceTarget")
-    pose = _pose_at(v, 0)
-    twist = _new(Twist, v[7:10], v[10:13])
+def _msg_target(kit: _Constructors, v: np.ndarray, flags: int, stamp: float) -> ImpedanceTarget:
     i = 13
-    gripper = k_st = None
+    gripper = k_st = stiffness = None
     if flags & TARGET_GRIPPER:
-        w, sp, f = v[13:16].tolist()
-        gripper = _new(GripperCommand, _nonneg(w), _nonneg(sp), _nonneg(f))
+        gripper = kit.gripper_command(*v[13:16].tolist())
         i = 16
     if flags & TARGET_K_ST:
-        k_st = float(v[i])
-        if k_st <= 0.0:
-            raise _SlowPathError
-    return _new(ImpedanceTarget, pose, stamp, twist, gripper, k_st, None)
+        k_st = kit.k_st(float(v[i]))
+        i += 1
+    if flags & TARGET_STIFFNESS:
+        stiffness = kit.stiffness(v, i)
+    # positional: the field order is pinned by `_FAST_FIELDS` (tests fail if it changes)
+    return kit.new(ImpedanceTarget, kit.pose(v, 0), stamp, kit.twist(v, 7), gripper, k_st, stiffness)
 
 
-def _fast_observation(r: _Reader, flags: int, stamp: float, dof: int) -> RobotObservation:
-    has_gripper = bool(flags & OBS_GRIPPER)
-    arm, v = _fast_arm(r, stamp, dof, 7 + (4 if has_gripper else 0), "RobotObservation")
-    wrench = _new(Wrench, v[:3], v[3:6], float(v[6]))
+def _msg_observation(kit: _Constructors, v: np.ndarray, flags: int, stamp: float, dof: int) -> RobotObservation:
+    arm = kit.arm(v, dof, stamp)
+    i = 3 * dof + 13
+    wrench = kit.wrench(v, i, float(v[i + 6]))
     gripper = None
-    if has_gripper:
-        w, vel, f, gstamp = v[7:11].tolist()
-        gripper = _new(GripperState, _nonneg(w), vel, f, bool(flags & OBS_OBJECT_DETECTED), gstamp)
-    return _new(RobotObservation, arm, wrench, gripper)
+    if flags & OBS_GRIPPER:
+        width, velocity, force, gripper_stamp = v[i + 7 : i + 11].tolist()
+        gripper = kit.gripper_state(width, velocity, force, bool(flags & OBS_OBJECT_DETECTED), gripper_stamp)
+    return kit.new(RobotObservation, arm, wrench, gripper)
 
 
-def _try_fast(fast: Callable[..., T], r: _Reader, *args: Any) -> T | None:
-    """Run a fast decoder; on `_SlowPathError` (or numpy's overflow warning raised as an error
-    where warnings are errors), rewind the reader and return None: the constructors decide."""
-    if not _FAST:
-        return None
-    pos = r.pos
-    try:
-        return fast(r, *args)
-    except (_SlowPathError, RuntimeWarning):
-        r.pos = pos
-        return None
+def _msg_diagnostics(kit: _Constructors, v: np.ndarray, flags: int, stamp: float, faults: int) -> ControllerDiagnostics:
+    """k_st, target_age, K (36), F_c (6), pose error (6). A target_age of +inf (before the first
+    target) fails the block check: such messages take the constructors' path."""
+    k_st, target_age = v[:2].tolist()
+    return kit.new(
+        ControllerDiagnostics,
+        stamp,
+        kit.nonneg(k_st),
+        v[2:38].reshape(6, 6),
+        v[38:44],
+        v[44:50],
+        kit.nonneg(target_age),
+        kit.faults(faults),
+        bool(flags & DIAG_HOLDING),
+    )
 
 
 # --------------------------------------------------------------------------- decoders
-# Each takes (reader over the payload, flags, header stamp) and returns the message. Layout and
-# length checks come first (shared by both paths); values are then checked by `_try_fast` or,
-# failing that, by the type constructors.
+# Each takes (reader over the payload, flags, header stamp) and returns the message. Prefix and
+# flag checks come first; `_floats` then checks the length and builds the message (both paths).
 
 
-def _dec_pose(r: _Reader, flags: int, stamp: float) -> Pose:
-    _expect_len(r, 56, "Pose")
-    fast = _try_fast(_fast_pose, r, flags, stamp)
-    if fast is not None:
-        return fast
-    v = r.f64(7, "Pose")
-    return Pose(v[:3], v[3:7])
+def _fixed(what: str, n: int, build: _Build) -> _Dec:
+    """The decoder of a payload of exactly n float64s."""
+
+    def dec(r: _Reader, flags: int, stamp: float) -> Any:
+        return _floats(r, n, what, build, flags, stamp)
+
+    return dec
 
 
-def _dec_twist(r: _Reader, flags: int, stamp: float) -> Twist:
-    _expect_len(r, 48, "Twist")
-    fast = _try_fast(_fast_twist, r, flags, stamp)
-    if fast is not None:
-        return fast
-    v = r.f64(6, "Twist")
-    return Twist(v[:3], v[3:6])
+_dec_pose = _fixed("Pose", 7, lambda kit, v, flags, stamp: kit.pose(v, 0))
+_dec_twist = _fixed("Twist", 6, lambda kit, v, flags, stamp: kit.twist(v, 0))
+_dec_wrench = _fixed("Wrench", 6, lambda kit, v, flags, stamp: kit.wrench(v, 0, stamp))
+_dec_gripper_state = _fixed(
+    "GripperState",
+    3,
+    lambda kit, v, flags, stamp: kit.gripper_state(*v.tolist(), bool(flags & GRIPPER_OBJECT_DETECTED), stamp),
+)
+_dec_gripper_command = _fixed("GripperCommand", 3, lambda kit, v, flags, stamp: kit.gripper_command(*v.tolist()))
 
 
-def _dec_wrench(r: _Reader, flags: int, stamp: float) -> Wrench:
-    _expect_len(r, 48, "Wrench")
-    fast = _try_fast(_fast_wrench, r, flags, stamp)
-    if fast is not None:
-        return fast
-    v = r.f64(6, "Wrench")
-    return Wrench(v[:3], v[3:6], stamp)
+def _dec_teleop(r: _Reader, flags: int, stamp: float) -> TeleopSample:
+    return cast(TeleopSample, _constructed(r, 8, "TeleopSample", _msg_teleop, flags, stamp))  # device rate
 
 
-def _arm_layout(r: _Reader, extra: int, what: str) -> int:
-    """Check the ArmState prefix (dof, reserved, exact length); returns dof."""
+def _arm_layout(r: _Reader, what: str) -> int:
+    """Check the ArmState prefix (dof, reserved); returns dof (`_floats` checks the length)."""
     dof, reserved = r.unpack(_U32X2, f"{what} dof")
     if not 1 <= dof <= MAX_DOF:
         raise DecodeError("invalid", f"{what}: dof must be in [1, {MAX_DOF}], got {dof}")
     if reserved != 0:
         raise DecodeError("invalid", f"{what}: reserved word must be 0")
-    _expect_len(r, 8 * (3 * dof + 13 + extra), what)
     return int(dof)
 
 
-def _slow_arm(r: _Reader, stamp: float, dof: int, extra: int, what: str) -> tuple[ArmState, np.ndarray]:
-    a = 3 * dof
-    v = r.f64(a + 13 + extra, what)
-    arm = ArmState(
-        v[:dof],
-        v[dof : 2 * dof],
-        v[2 * dof : a],
-        Pose(v[a : a + 3], v[a + 3 : a + 7]),
-        Twist(v[a + 7 : a + 10], v[a + 10 : a + 13]),
-        stamp,
-    )
-    return arm, v[a + 13 :]
-
-
 def _dec_arm(r: _Reader, flags: int, stamp: float) -> ArmState:
-    dof = _arm_layout(r, 0, "ArmState")
-    fast = _try_fast(_fast_arm, r, stamp, dof, 0, "ArmState")
-    if fast is not None:
-        return fast[0]
-    return _slow_arm(r, stamp, dof, 0, "ArmState")[0]
-
-
-def _dec_gripper_state(r: _Reader, flags: int, stamp: float) -> GripperState:
-    _expect_len(r, 24, "GripperState")
-    fast = _try_fast(_fast_gripper_state, r, flags, stamp)
-    if fast is not None:
-        return fast
-    v = r.f64(3, "GripperState")
-    return GripperState(float(v[0]), float(v[1]), float(v[2]), bool(flags & GRIPPER_OBJECT_DETECTED), stamp)
-
-
-def _dec_gripper_command(r: _Reader, flags: int, stamp: float) -> GripperCommand:
-    _expect_len(r, 24, "GripperCommand")
-    fast = _try_fast(_fast_gripper_command, r, flags, stamp)
-    if fast is not None:
-        return fast
-    v = r.f64(3, "GripperCommand")
-    return GripperCommand(float(v[0]), float(v[1]), float(v[2]))
+    dof = _arm_layout(r, "ArmState")
+    return cast(ArmState, _floats(r, 3 * dof + 13, "ArmState", _msg_arm, dof, stamp))
 
 
 def _dec_camera(r: _Reader, flags: int, stamp: float) -> CameraFrame:
@@ -559,79 +619,30 @@ def _dec_camera(r: _Reader, flags: int, stamp: float) -> CameraFrame:
     return CameraFrame(name, px, mats[:9].reshape(3, 3), mats[9:].reshape(4, 4), stamp)
 
 
-def _dec_teleop(r: _Reader, flags: int, stamp: float) -> TeleopSample:
-    _expect_len(r, 64, "TeleopSample")
-    v = r.f64(8, "TeleopSample")
-    return TeleopSample(
-        Pose(v[:3], v[3:7]),
-        bool(flags & TELEOP_CLUTCH),
-        float(v[7]),
-        stamp,
-        retain=bool(flags & TELEOP_RETAIN),
-        discard=bool(flags & TELEOP_DISCARD),
-    )
-
-
 def _dec_target(r: _Reader, flags: int, stamp: float) -> ImpedanceTarget:
     if flags & TARGET_K_ST and flags & TARGET_STIFFNESS:
         raise DecodeError("flags", "ImpedanceTarget: k_st and stiffness flags are exclusive")
     n = 13 + (3 if flags & TARGET_GRIPPER else 0) + (1 if flags & TARGET_K_ST else 0)
     n += 36 if flags & TARGET_STIFFNESS else 0
-    _expect_len(r, 8 * n, "ImpedanceTarget")
-    fast = _try_fast(_fast_target, r, flags, stamp)
-    if fast is not None:
-        return fast
-    v = r.f64(n, "ImpedanceTarget")
-    i = 13
-    gripper = k_st = stiffness = None
-    if flags & TARGET_GRIPPER:
-        gripper = GripperCommand(float(v[i]), float(v[i + 1]), float(v[i + 2]))
-        i += 3
-    if flags & TARGET_K_ST:
-        k_st = float(v[i])
-        if math.isnan(k_st):
-            raise DecodeError("invalid", "ImpedanceTarget.k_st is NaN")
-        i += 1
-    if flags & TARGET_STIFFNESS:
-        stiffness = v[i : i + 36].reshape(6, 6)
-    return ImpedanceTarget(
-        Pose(v[:3], v[3:7]), stamp, Twist(v[7:10], v[10:13]), gripper=gripper, k_st=k_st, stiffness=stiffness
-    )
+    read = _constructed if flags & TARGET_STIFFNESS else _floats
+    return cast(ImpedanceTarget, read(r, n, "ImpedanceTarget", _msg_target, flags, stamp))
 
 
 def _dec_observation(r: _Reader, flags: int, stamp: float) -> RobotObservation:
     if flags & OBS_OBJECT_DETECTED and not flags & OBS_GRIPPER:
         raise DecodeError("flags", "RobotObservation: object-detected flag without gripper flag")
-    has_gripper = bool(flags & OBS_GRIPPER)
-    extra = 7 + (4 if has_gripper else 0)
-    dof = _arm_layout(r, extra, "RobotObservation")
-    fast = _try_fast(_fast_observation, r, flags, stamp, dof)
-    if fast is not None:
-        return fast
-    arm, v = _slow_arm(r, stamp, dof, extra, "RobotObservation")
-    wrench = Wrench(v[:3], v[3:6], float(v[6]))
-    gripper = None
-    if has_gripper:
-        gripper = GripperState(float(v[7]), float(v[8]), float(v[9]), bool(flags & OBS_OBJECT_DETECTED), float(v[10]))
-    return RobotObservation(arm, wrench, gripper)
+    extra = 7 + (4 if flags & OBS_GRIPPER else 0)
+    dof = _arm_layout(r, "RobotObservation")
+    return cast(
+        RobotObservation, _floats(r, 3 * dof + 13 + extra, "RobotObservation", _msg_observation, flags, stamp, dof)
+    )
 
 
 def _dec_diagnostics(r: _Reader, flags: int, stamp: float) -> ControllerDiagnostics:
     faults, reserved = r.unpack(_U32X2, "ControllerDiagnostics faults")
     if reserved != 0:
         raise DecodeError("invalid", "ControllerDiagnostics: reserved word must be 0")
-    _expect_len(r, 8 * 50, "ControllerDiagnostics")
-    v = r.f64(50, "ControllerDiagnostics")
-    return ControllerDiagnostics(
-        stamp,
-        float(v[0]),
-        v[2:38].reshape(6, 6),
-        v[38:44],
-        v[44:50],
-        target_age=float(v[1]),
-        faults=faults,
-        holding=bool(flags & DIAG_HOLDING),
-    )
+    return cast(ControllerDiagnostics, _floats(r, 50, "ControllerDiagnostics", _msg_diagnostics, flags, stamp, faults))
 
 
 def _dec_health(r: _Reader, flags: int, stamp: float) -> Health:
