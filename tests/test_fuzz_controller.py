@@ -38,6 +38,7 @@ from impact_hal.config import ImpactConfig, SafetyConfig, create_robot, load_con
 from impact_hal.control import ControlLoop, build_controller
 from impact_hal.control import _kernel as kern
 from impact_hal.errors import ValidationError
+from impact_hal.geometry import quat_multiply
 from impact_hal.types import ImpedanceTarget, Pose, Twist
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -142,19 +143,6 @@ def segments(draw: st.DrawFn) -> Segment:
 sequences = st.lists(segments(), min_size=2, max_size=7)
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ]
-    )
-
-
 def _stiffness(seg: Segment) -> np.ndarray:
     """The full K a segment sends: huge isotropic, huge rotational, indefinite, asymmetric, random PSD."""
     rng = np.random.default_rng(seg.variant)
@@ -232,7 +220,7 @@ class Client:
             pos = pos + np.array([0.0, 0.0, -1.0]) if seg.variant % 2 else np.array([2.0, 0.0, 0.4])
         elif seg.kind == "rotation":
             half = 0.5 * seg.size
-            quat = _quat_mul(np.array([*(math.sin(half) * vec), math.cos(half)]), quat)
+            quat = quat_multiply(np.array([*(math.sin(half) * vec), math.cos(half)]), quat)
             self.quat = quat.copy()
         return lambda stamp: make_target(pos, quat, stamp, twist, k_st, stiff)
 

@@ -458,3 +458,30 @@ def test_progress_lines_every_progress_seconds_of_backend_time(port: int, caplog
     assert len(got) == 2, got
     assert got[0].startswith("ctrl_progress: t = 0.1 s sim") and got[1].startswith("ctrl_progress: t = 0.2 s sim")
     assert all("k_st" in line for line in got)
+
+
+def test_summary_is_written_first_and_a_closed_stdout_is_survived(tmp_path: Path, port: int) -> None:
+    """``controller | tee`` and Ctrl-C: tee dies first, so the summary's print finds a closed
+    pipe. The --summary file is written before the print, and the node still exits 0 without a
+    traceback (nor the interpreter's 'Exception ignored' on its last flush)."""
+    import subprocess
+    import sys
+
+    from test_nodes_util import node_env
+
+    out, err = tmp_path / "summary" / "run.json", tmp_path / "stderr.log"
+    cmd = [sys.executable, "-m", "impact_hal.nodes.controller", "--config", str(MOCK), "--camera-fps", "0"]
+    cmd += ["--sim-seconds", "0.3", "--summary", str(out), "--zenoh-port", str(port)]
+    with err.open("wb") as log:
+        proc = subprocess.Popen(cmd, env=node_env(), stdout=subprocess.PIPE, stderr=log)
+        assert proc.stdout is not None
+        proc.stdout.close()  # the reader is gone before the node prints anything
+        code = proc.wait(60.0)
+    text = err.read_text(errors="replace")
+    assert code == 0, text[-3000:]
+    assert "Traceback" not in text and "Exception ignored" not in text, text[-3000:]
+    assert "stdout is closed" in text
+    import json
+
+    summary = json.loads(out.read_text())
+    assert summary["node"] == "controller" and summary["ticks"] >= 250

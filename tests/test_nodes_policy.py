@@ -262,3 +262,146 @@ def test_policy_claims_command_and_tells_its_user_about_a_hold(caplog: pytest.Lo
         robot.disconnect()
         probe.close()
         node.close()
+
+
+class _ResetCounting(_FixedPolicy):
+    """`_FixedPolicy` that counts its resets."""
+
+    def __init__(self) -> None:
+        self.reset_calls = 0
+
+    def reset(self) -> None:
+        self.reset_calls += 1
+
+
+class _CameraPolicy(_ResetCounting):
+    """`_ResetCounting` reading one camera: it records the value of each image it steps on."""
+
+    class config:  # noqa: N801 - mirrors ImPACTPolicy.config
+        camera_names: tuple[str, ...] = ("wrist",)
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[int] = []
+
+    def select_target(self, images: dict[str, np.ndarray], state: np.ndarray, stamp: float) -> ImpedanceTarget:
+        self.seen.append(int(images["wrist"][0, 0, 0]))
+        return super().select_target(images, state, stamp)
+
+
+def _frame(stamp: float, value: int, name: str = "wrist") -> object:
+    from impact_hal.types import CameraFrame
+
+    return CameraFrame(name, np.full((4, 4, 3), value, np.uint8), np.eye(3), np.eye(4), stamp)
+
+
+class _Spinning:
+    """A `PolicyNode` of `policy` spinning on a thread, its targets recorded instead of sent."""
+
+    def __init__(self, policy: object, **kwargs: object) -> None:
+        import threading
+
+        from impact_hal.config import create_robot, load_config
+        from impact_hal.nodes.policy import PolicyNode
+
+        self.node = PolicyNode(policy, "polbot", every_step=True, transport=TransportConfig(port=free_port()), **kwargs)  # type: ignore[arg-type]
+        self.targets: list[ImpedanceTarget] = []
+        self.node._put = self.targets.append  # type: ignore[method-assign]
+        self.robot = create_robot(load_config(MOCK))
+        self.robot.connect()
+        self.thread = threading.Thread(target=self.node.spin, daemon=True)
+        self.thread.start()
+
+    def state(self, stamp: float) -> None:
+        from dataclasses import replace
+
+        from impact_hal.transport.messages import RobotObservation
+
+        arm = replace(self.robot.arm.read(), stamp=stamp)
+        self.node._on_state(RobotObservation(arm, self.robot.ft.read(), None))
+
+    def close(self) -> None:
+        self.node.stop()
+        self.thread.join(5.0)
+        self.node.close()
+        self.robot.disconnect()
+
+
+def test_lockstep_answers_a_state_only_with_its_frames() -> None:
+    """The frames and the state arrive in either order: a lockstep step waits for the frame of
+    its state, unless the camera's interval says no newer frame is due by then."""
+    policy = _CameraPolicy()
+    run = _Spinning(policy, frame_wait=10.0)
+    node = run.node
+    try:
+        node._on_frame(_frame(0.0, 0))
+        run.state(0.02)  # before its frame: the frame of 0.0 is not its (the interval is unknown yet)
+        time.sleep(0.3)
+        assert run.targets == [] and node.steps == 0
+        node._on_frame(_frame(0.02, 2))
+        assert wait_for(lambda: len(run.targets) == 1, 3.0)
+        assert policy.seen == [2] and run.targets[0].stamp == 0.02
+        run.state(0.04)  # the interval is known now (20 ms): the frame of 0.02 is not the one of 0.04
+        time.sleep(0.3)
+        assert len(run.targets) == 1
+        node._on_frame(_frame(0.04, 4))
+        assert wait_for(lambda: len(run.targets) == 2, 3.0)
+        assert policy.seen == [2, 4] and node.frame_timeouts == 0
+    finally:
+        run.close()
+    # a camera slower than the policy: its newest frame is current until its next one is due
+    node._on_frame(_frame(0.1, 10))
+    node._interval.clear()
+    node._on_frame(_frame(0.2, 20))  # a 10 fps camera
+    newest = node._frames["wrist"]
+    assert node._interval["wrist"] == pytest.approx(0.1)
+    assert node.current(newest, 0.2) and node.current(newest, 0.26) and node.current(newest, 0.28)
+    assert not node.current(newest, 0.3)  # its next frame is due: wait for it
+    assert not node.current(newest, 0.18)  # a frame after the state: another episode's
+    node._on_frame(_frame(0.0, 0))  # a restarted clock: the interval is unknown again
+    assert "wrist" not in node._interval and not node.current(node._frames["wrist"], 0.02)
+
+
+def test_lockstep_frame_wait_is_bounded() -> None:
+    """A frame that never comes: after `frame_wait` the step goes on with the newest, counted."""
+    policy = _CameraPolicy()
+    run = _Spinning(policy, frame_wait=0.3)
+    try:
+        run.state(0.0)  # no frame at all: after the wait, the hold at k_min
+        assert wait_for(lambda: len(run.targets) == 1, 3.0)
+        assert run.targets[0].k_st == policy.k_min and run.node.standing == 1
+        run.node._on_frame(_frame(0.0, 5))
+        t0 = time.monotonic()
+        run.state(0.02)  # its frame never comes: the one of 0.0, after the wait
+        assert wait_for(lambda: len(run.targets) == 2, 3.0)
+        assert time.monotonic() - t0 >= 0.25
+        assert policy.seen == [5] and run.node.frame_timeouts == 2
+        assert run.node.counters()["policy.frame_timeouts"] == 2
+    finally:
+        run.close()
+
+
+def test_one_policy_process_serves_episode_after_episode() -> None:
+    """An episode START (or a clock that went back: a reset backend) resets the pacing, the
+    policy and the last target, so a new episode from t = 0 is answered at once."""
+    from impact_hal.transport.messages import EpisodeEvent, EpisodeKind
+
+    policy = _ResetCounting()
+    run = _Spinning(policy)
+    node = run.node
+    try:
+        for i in range(3):
+            run.state(0.02 * i)
+            assert wait_for(lambda i=i: len(run.targets) == i + 1, 3.0)
+        assert policy.reset_calls == 1 and node.last_target is not None
+        node._on_event(EpisodeEvent(EpisodeKind.START, 1, 0.05))
+        run.state(0.05)  # the next episode (the clock goes on): paced from here, not from t = 0.06
+        assert wait_for(lambda: len(run.targets) == 4, 3.0), node.counters()
+        assert policy.reset_calls == 2 and node.resets == 2 and node.last_target is run.targets[-1]
+        run.state(0.0)  # no START, but the clock went back (a reset backend): a new episode all the same
+        assert wait_for(lambda: len(run.targets) == 5, 3.0), node.counters()
+        run.state(0.02)
+        assert wait_for(lambda: len(run.targets) == 6, 3.0)
+        assert policy.reset_calls == 3 and [t.stamp for t in run.targets] == [0.0, 0.02, 0.04, 0.05, 0.0, 0.02]
+    finally:
+        run.close()

@@ -91,6 +91,7 @@ def test_recorder_node_writes_episodes_that_load(tmp_path: Path) -> None:
         assert wait_for(lambda: rec.counts["saved"] == 1 and rec.counts["discarded"] == 1, 20.0)
         rec.flush()
         assert rec.counts["dropped"] == 0 and rec.counts["failed"] == 0
+        assert rec.counters()["recorder.episodes"] == 1  # where a restarted teleop node continues
     finally:
         src.close()
         rec.on_stop()

@@ -323,3 +323,97 @@ def test_teleop_resumes_after_a_stall_by_re_anchoring_its_clutch(
         tel.close()
         ctrl.on_stop()
         ctrl.close()
+
+
+def _dataset(root: Path, total: object) -> Path:
+    import json
+
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v3.0", "total_episodes": total}))
+    return root
+
+
+def test_dataset_episodes_continues_a_lerobot_dataset(tmp_path: Path) -> None:
+    from impact_hal.nodes.teleop import dataset_episodes
+
+    assert dataset_episodes(_dataset(tmp_path / "a", 7)) == 7
+    with pytest.raises(ConfigError, match="no LeRobot dataset there"):
+        dataset_episodes(tmp_path / "missing")
+    with pytest.raises(ConfigError, match="no total_episodes count"):
+        dataset_episodes(_dataset(tmp_path / "b", "7"))
+    (tmp_path / "c" / "meta").mkdir(parents=True)
+    (tmp_path / "c" / "meta" / "info.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="cannot read"):
+        dataset_episodes(tmp_path / "c")
+
+
+def test_teleop_cli_episode_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from impact_hal.nodes.teleop import build_parser, main
+
+    assert build_parser().parse_args([]).episode is None  # default: a recorder's count, or 0
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["--episode", "3", "--dataset", str(tmp_path)])
+    assert exc.value.code == 2 and "not allowed with" in capsys.readouterr().err
+    assert main(["--config", str(MOCK), "--dataset", str(tmp_path / "none")]) == 2  # one line, no traceback
+    assert main(["--config", str(MOCK), "--episode", "-1"]) == 2
+
+
+def _health(counters: dict[str, int], node: str = "recorder") -> Health:
+    return Health(node, Status.OK, 1.0, time.time(), counters)
+
+
+def test_teleop_takes_the_dataset_count_of_a_running_recorder(caplog: pytest.LogCaptureFixture) -> None:
+    pytest.importorskip("zenoh")
+    import logging
+    import threading
+
+    from impact_hal.nodes.teleop import TeleopNode
+    from impact_hal.transport import keys
+    from impact_hal.transport.messages import EpisodeEvent
+    from impact_hal.transport.node import Node
+    from impact_hal.transport.session import TransportConfig, free_port
+
+    transport = TransportConfig(port=free_port())
+    node = TeleopNode(_Late(), "telbot", episode=None, recorder_wait=10.0, transport=transport)
+    probe = Node("probe", "telbot", transport=transport, health_period=None)
+    events: list[EpisodeEvent] = []
+    probe.subscribe(keys.episode("telbot"), EpisodeEvent, events.append)
+    health = probe.publisher(keys.health("telbot"), Health)
+    spin = threading.Thread(target=node.spin, daemon=True)
+    try:
+        assert wait_for(lambda: health.matched() and node._episode_pub.matched(), 10.0)
+        spin.start()  # listens for a recorder before its first step
+        time.sleep(0.2)
+        assert node._episode_pending  # nothing heard yet: still waiting
+        health.put(_health({"loop.overruns": 1}, node="controller"))  # not a recorder: ignored
+        health.put(_health({"recorder.saved": 2, "recorder.episodes": 9}))
+        assert wait_for(lambda: not node._episode_pending, 5.0)
+        assert node.episode == 9
+        home = default_model().fk(PANDA_HOME)
+        for i in range(3):  # the operator's START comes on its third step
+            node._on_state(_obs(0.02 * i, home))
+            time.sleep(0.05)
+        assert wait_for(lambda: len(events) == 1, 5.0)
+        assert events[0].kind == EpisodeKind.START and events[0].episode == 9
+    finally:
+        node.stop()
+        spin.join(5.0)
+        probe.close()
+        node.close()
+    # a recorder that reports only this run's saves: that, with a warning; none: 0
+    quiet = TeleopNode(_Late(), "telbot2", episode=None, transport=TransportConfig(port=free_port()))
+    try:
+        caplog.set_level(logging.WARNING, logger="impact_hal.nodes.teleop")
+        quiet._on_health(_health({"recorder.saved": 4}))
+        quiet._step(_obs(0.0))
+        assert quiet.episode == 4 and any("reports no recorder.episodes" in r.getMessage() for r in caplog.records)
+    finally:
+        quiet.close()
+    alone = TeleopNode(_Late(), "telbot3", episode=None, recorder_wait=0.2, transport=TransportConfig(port=free_port()))
+    try:
+        t0 = time.monotonic()
+        alone.stop()
+        alone.spin()  # stopped at once: only the recorder wait
+        assert alone.episode == 0 and not alone._episode_pending and time.monotonic() - t0 < 2.0
+    finally:
+        alone.close()

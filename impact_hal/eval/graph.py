@@ -5,10 +5,9 @@ control loop; here each episode runs the deployed graph instead, on a private lo
 
 - this (the eval worker's) process is the **controller node** (`ControllerNode`, lockstep clock,
   one period per policy step), on the worker's simulator, reset to the episode's seed;
-- ``python -m impact_hal.eval.graph`` (``impact_hal.nodes.policy``'s command line and node,
-  `SyncedPolicyNode`) is the **policy node**, a fresh process per episode (so it starts with
-  no ensembling history and no pacing state), lockstep, on the CPU with one thread, like the
-  in-process policy.
+- ``python -m impact_hal.nodes.policy`` is the **policy node**, the deployed one, a fresh
+  process per episode (a clean start; the node would also reset on a restarted clock),
+  lockstep, on the CPU with one thread, like the in-process policy.
 
 The lockstep clock makes the episode deterministic and not paced by the wall clock: the
 simulation waits for each period's target. The two paths see the same inputs, so they give the
@@ -19,10 +18,13 @@ policy reads and sends the frames with the boundary state (the node's own camera
 renders between ticks, staggered over the frame period, and nothing before the first tick).
 Zenoh hands the frames and the state to the policy node's subscribers in either order
 (measured: 4-6 of 35 steps answered with the previous period's frames, the first with none,
-whatever the publishers' QoS), so `SyncedPolicyNode` holds a state back until every camera's
-frame of that state has arrived. The task's success poll runs at the boundary too, and a
-success ends the episode after that tick, as in-process. The telemetry and the episode
-statistics are tick hooks on the node's control loop, as in-process.
+whatever the publishers' QoS); the policy node, in lockstep, answers a state only with frames
+rendered from it (`PolicyNode`, "Frames in lockstep"); here its bounded wait for them is
+longer than the controller's timeouts, so a frame that never comes ends the episode as an
+error (the lockstep timeout) before the node could step on a stale one. The task's success
+poll runs at the boundary too, and a success ends the episode after that tick, as in-process.
+The telemetry and the episode statistics are tick hooks on the node's control loop, as
+in-process.
 
 What differs: the policy node always sends its ``k_st`` (a fixed law ignores it; in-process
 drops it), and a non-finite prediction is a missed lockstep period (the node sends nothing):
@@ -33,7 +35,6 @@ the timings.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import io
@@ -48,14 +49,10 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from impact_hal.errors import ImpactError
 from impact_hal.eval.rollout import POLICY_RATE_HZ, EpisodeStats, SuccessPoll, policy_gains, policy_result, policy_task
-from impact_hal.nodes.common import node_transport, run_node
 from impact_hal.nodes.controller import ControllerNode, ControllerOptions
-from impact_hal.nodes.policy import PolicyNode, build_parser, intra_op_threads
 from impact_hal.transport import keys
 from impact_hal.transport.keys import QoS
-from impact_hal.transport.messages import RobotObservation
 from impact_hal.transport.session import ENV_CONNECT, ENV_LISTEN, ENV_MODE, ENV_PORT, TransportConfig, free_port
 from impact_hal.types import CameraFrame
 
@@ -65,15 +62,14 @@ if TYPE_CHECKING:
     from impact_hal.tasks.episode import EpisodeResult, TickObserver
     from impact_hal.types import ArmState
 
-__all__ = ["GraphTimeouts", "SyncedPolicyNode", "policy_node_argv", "policy_node_main", "run_graph_episode"]
+__all__ = ["GraphTimeouts", "policy_node_argv", "run_graph_episode"]
 
-POLICY_MODULE = "impact_hal.eval.graph"  # the policy node's command line, `SyncedPolicyNode`
+POLICY_MODULE = "impact_hal.nodes.policy"  # the deployed policy node
 # the frames and the state block rather than drop: in lockstep the controller waits anyway, and a
 # lost frame would stall the policy node's step until the state is re-sent
 EVAL_QOS = QoS("block", keys.CHANNELS["state"].qos.priority)
 MATCH_POLL_S = 0.01
 WATCH_POLL_S = 0.05
-STAMP_EPS = 1e-9  # s: a frame rendered at the state's tick carries the state's stamp
 LOG_TAIL_CHARS = 2000
 
 
@@ -139,66 +135,16 @@ class _EvalControllerNode(ControllerNode):
             time.sleep(MATCH_POLL_S)
 
 
-class SyncedPolicyNode(PolicyNode):
-    """The policy node that steps on a state only once every camera it reads has delivered the
-    frame of that state (stamp at or after the state's), so that a lockstep step sees exactly
-    what the in-process rollout sees. The newest state waits (a re-sent one replaces it); the
-    frames' and the state's callbacks may run on different Zenoh threads, hence the lock."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        self._sync = threading.Lock()
-        self._pending: RobotObservation | None = None
-        super().__init__(*args, **kwargs)
-
-    def _on_state(self, obs: RobotObservation) -> None:
-        with self._sync:
-            self._pending = obs
-            self._release()
-
-    def _on_frame(self, frame: CameraFrame) -> None:
-        super()._on_frame(frame)
-        with self._sync:
-            self._release()
-
-    def _release(self) -> None:
-        obs = self._pending
-        if obs is None:
-            return
-        frames = self._frames
-        if all(c in frames and frames[c].stamp + STAMP_EPS >= obs.stamp for c in self.cameras):
-            self._pending = None
-            super()._on_state(obs)
-
-
-def _build_policy_node(args: argparse.Namespace, config: ImpactConfig) -> SyncedPolicyNode:
-    """`impact_hal.nodes.policy`'s node from its command line, as `SyncedPolicyNode`."""
-    import torch
-
-    from impact_hal.learning.policy import ImpACTPolicy
-
-    torch.set_num_threads(intra_op_threads(args.threads))
-    ctrl = config.controller
-    policy = ImpACTPolicy.load(args.checkpoint, device=args.device, k_min=ctrl.k_min, k_max=ctrl.k_max)
-    return SyncedPolicyNode(
-        policy,
-        config.robot,
-        name=args.name,
-        rate=args.rate,
-        every_step=args.lockstep,
-        transport=node_transport(config, args),
-        handle_signals=True,
-    )
-
-
-def policy_node_main(argv: list[str] | None = None) -> int:
-    """``python -m impact_hal.eval.graph``: the policy node's options (`nodes.policy.build_parser`)."""
-    return run_node(build_parser(), argv, _build_policy_node, bad_input=(ImpactError, FileNotFoundError, ValueError))
-
-
 def policy_node_argv(
-    checkpoint: str | Path, config_path: str | Path, port: int, *, rate: float = POLICY_RATE_HZ
+    checkpoint: str | Path,
+    config_path: str | Path,
+    port: int,
+    *,
+    rate: float = POLICY_RATE_HZ,
+    frame_wait: float = GraphTimeouts.start + GraphTimeouts.period,
 ) -> list[str]:
-    """The policy node's command line: lockstep at `rate`, CPU, one thread, on `port`."""
+    """The policy node's command line: lockstep at `rate`, waiting up to `frame_wait` s for each
+    state's frames, CPU, one thread, on `port`."""
     return [
         sys.executable,
         "-m",
@@ -210,6 +156,8 @@ def policy_node_argv(
         "--rate",
         repr(float(rate)),
         "--lockstep",
+        "--frame-wait",
+        repr(float(frame_wait)),
         "--device",
         "cpu",
         "--threads",
@@ -318,7 +266,7 @@ def run_graph_episode(
     log_cm: Any = open(log_path, "w+b") if log_path is not None else tempfile.TemporaryFile()  # noqa: SIM115
     with log_cm as log:
         proc = subprocess.Popen(
-            policy_node_argv(checkpoint, config_path, port, rate=rate),
+            policy_node_argv(checkpoint, config_path, port, rate=rate, frame_wait=timeouts.start + timeouts.period),
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
@@ -373,7 +321,3 @@ def run_graph_episode(
         polls=node.boundaries,
         safety_rejections=int(node.controller.counters.targets_rejected),
     )
-
-
-if __name__ == "__main__":
-    sys.exit(policy_node_main())

@@ -43,6 +43,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -592,12 +593,15 @@ class ControllerNode(Node):
 
     def on_stop(self) -> None:
         if self.robot is not None and self.robot.is_connected:
-            summary = self.summary()
-            text = json.dumps(summary)
-            print(text, flush=True)
-            if self.options.summary is not None:
-                self.options.summary.parent.mkdir(parents=True, exist_ok=True)
-                self.options.summary.write_text(text)
+            text = json.dumps(self.summary())
+            path = self.options.summary
+            if path is not None:  # first: the print below may find stdout gone (a `| tee` killed by Ctrl-C)
+                try:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    path.write_text(text)
+                except OSError as exc:
+                    log.error("%s: cannot write the summary to %s: %s", self.name, path, exc)
+            print_summary(text)
         if self.worker is not None:
             self.worker.close()
         self._shutdown_robot()
@@ -609,6 +613,20 @@ class ControllerNode(Node):
                 robot.disconnect()
             except Exception:
                 log.exception("%s: disconnecting the robot failed", self.name)
+
+
+def print_summary(text: str) -> None:
+    """Print the run summary line; a closed stdout (its reader died: ``| tee`` on Ctrl-C) is
+    logged and stdout pointed at /dev/null, so neither this nor the interpreter's final flush
+    raises (BrokenPipeError) and the shutdown goes on."""
+    try:
+        print(text, flush=True)
+    except (BrokenPipeError, ValueError) as exc:  # ValueError: stdout already closed
+        log.warning("controller: stdout is closed (%s): the summary was not printed", type(exc).__name__)
+        with contextlib.suppress(OSError, ValueError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
 
 
 # ---------------------------------------------------------------------------- command line

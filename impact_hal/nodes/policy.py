@@ -23,8 +23,26 @@ The controller must run the learned stiffness law to apply that ``k_st``: set
 in the controller's config (any other law ignores the target's ``k_st``; the node warns when
 its own config names another law). Until every camera has delivered a frame the node sends
 nothing, or with ``--lockstep`` (a lockstep controller needs an answer every period) it holds
-the pose the robot was in when the node started at ``k_min``. An ``EpisodeEvent`` START on
-``episode`` resets the policy (drops the ensembling history); so does the node's start.
+the pose the robot was in at the episode's first step at ``k_min``.
+
+Frames in lockstep: a state is answered only with frames rendered from it. Zenoh hands the
+frames and the state to their subscribers in either order, so a step waits until each camera's
+newest frame is *current* for the state (stamp t): stamped t (rendered at that tick), or older
+but with no newer one due before t (its stamp plus the shortest interval seen between that
+camera's frames is after t: a camera slower than the policy, or staggered over the period, as
+the controller node's own camera schedule is). Until a camera has sent two frames its interval
+is unknown and only a frame stamped t will do. The wait is bounded (``--frame-wait``, wall s,
+0.5 by default): past it the node steps with the newest frames it has (or, a camera with none
+yet, holds as above), counts it (``policy.frame_timeouts``) and logs it. A lockstep
+controller waits for the answer meanwhile, so at its start (no frames before its first tick;
+each camera's interval not yet known) a few steps pay the whole wait. Without ``--lockstep``
+the node steps at once with the newest frames.
+
+Episodes: an ``EpisodeEvent`` START on ``episode``, the node's start, and a state stamped
+before the last step's (the backend was reset: a new episode on a restarted clock) reset what
+is per episode: the policy (its ensembling history), the pacing (the next step is on the next
+state), the last target and the pose held while waiting for frames. So one policy process
+serves episode after episode.
 
 Command: the node claims command of the robot (`CommandClaim` on ``command``, with its targets'
 source) before its first target, keeps the claim alive on steps without a target and releases
@@ -73,6 +91,9 @@ __all__ = ["PolicyNode", "build_parser", "main"]
 log = logging.getLogger(__name__)
 
 MIN_RATE, MAX_RATE = 1.0, 1000.0
+FRAME_WAIT_S = 0.5  # wall s a lockstep step waits for its frames (module docstring)
+STAMP_EPS = 1e-9  # s: a frame rendered at the state's tick carries the state's stamp
+WAIT_POLL_S = 0.05  # s between checks of `stopping` while waiting
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "mujoco_wipe_learned.toml"
 
 
@@ -87,28 +108,36 @@ class PolicyNode(Node):
         name: str = "policy",
         rate: float = 50.0,
         every_step: bool = False,
+        frame_wait: float = FRAME_WAIT_S,
         transport: TransportConfig | None = None,
         handle_signals: bool = False,
     ) -> None:
         if not MIN_RATE <= rate <= MAX_RATE:
             raise ConfigError(f"rate must be in [{MIN_RATE}, {MAX_RATE}] Hz, got {rate}")
+        if not frame_wait >= 0.0:
+            raise ConfigError(f"frame wait must be >= 0 s, got {frame_wait}")
         super().__init__(name, robot, transport=transport, handle_signals=handle_signals)
         self.policy = policy
         self.cameras = tuple(policy.config.camera_names)
         self.step_period = 1.0 / rate
         self.every_step = every_step
+        self.frame_wait = frame_wait
         self.steps = 0
         self.targets = 0
         self.standing = 0  # targets sent while waiting for camera frames (every_step)
         self.waiting = 0  # steps skipped while waiting for camera frames
         self.errors = 0
+        self.frame_timeouts = 0  # lockstep steps taken without every camera's current frame
         self.resets = 0
         self.infer_max_s = 0.0
         self.last_target: ImpedanceTarget | None = None
         self._obs: RobotObservation | None = None
-        self._obs_event = threading.Event()
+        # the state and the frames arrive on Zenoh threads; the loop waits on them under this
+        self._cv = threading.Condition()
         self._frames: dict[str, CameraFrame] = {}
+        self._interval: dict[str, float] = {}  # per camera: the shortest interval seen between frames
         self._next_due = -float("inf")
+        self._last_step: float | None = None  # the stamp of this episode's last step
         self._hold_pose: Pose | None = None
         self._reset_pending = True
         self._claimed = False
@@ -123,12 +152,23 @@ class PolicyNode(Node):
     # ------------------------------------------------------------------ Zenoh callbacks
 
     def _on_state(self, obs: RobotObservation) -> None:
-        self._obs = obs
-        self._obs_event.set()
+        with self._cv:
+            self._obs = obs
+            self._cv.notify_all()
 
     def _on_frame(self, frame: CameraFrame) -> None:
-        if frame.name in self.cameras:
-            self._frames[frame.name] = frame
+        name = frame.name
+        if name not in self.cameras:
+            return
+        with self._cv:
+            prev = self._frames.get(name)
+            if prev is not None and frame.stamp < prev.stamp - STAMP_EPS:  # a restarted clock
+                self._interval.pop(name, None)
+            elif prev is not None and frame.stamp > prev.stamp + STAMP_EPS:
+                gap = frame.stamp - prev.stamp
+                self._interval[name] = min(gap, self._interval.get(name, gap))
+            self._frames[name] = frame
+            self._cv.notify_all()
 
     def _on_event(self, event: EpisodeEvent) -> None:
         if event.kind == EpisodeKind.START:
@@ -139,23 +179,75 @@ class PolicyNode(Node):
     def spin(self) -> None:
         last: RobotObservation | None = None
         while not self.stopping:
-            self._obs_event.clear()
-            obs = self._obs
-            if obs is None or obs is last:
-                self._obs_event.wait(0.1)
-                continue
+            with self._cv:
+                obs = self._obs
+                if obs is None or obs is last:
+                    self._cv.wait(WAIT_POLL_S)
+                    continue
             last = obs
-            if obs.stamp + 1e-9 >= self._next_due:
+            if self._last_step is not None and obs.stamp < self._last_step - STAMP_EPS:
+                self._reset_pending = True  # the backend's clock went back: a new episode
+            if self._reset_pending:
+                self._reset()
+            if obs.stamp + STAMP_EPS >= self._next_due:
                 self._next_due = obs.stamp + self.step_period
-                self._step(obs)
+                self._last_step = obs.stamp
+                self._step(obs, self._frames_for(obs) if self.every_step else None)
 
-    def _step(self, obs: RobotObservation) -> None:
+    def _reset(self) -> None:
+        """Forget the episode: the policy's history, the pacing, the last target, the held pose."""
+        self._reset_pending = False
+        self.policy.reset()
+        self._next_due = -float("inf")
+        self._last_step = None
+        self.last_target = None
+        self._hold_pose = None
+        self.resets += 1
+
+    def current(self, frame: CameraFrame | None, stamp: float) -> bool:
+        """Whether `frame` is the one its camera has for a state stamped `stamp` (module
+        docstring): rendered at that tick, or older with no newer frame due by then."""
+        if frame is None or frame.stamp > stamp + STAMP_EPS:  # none, or a frame of a previous episode
+            return False
+        if frame.stamp >= stamp - STAMP_EPS:
+            return True
+        interval = self._interval.get(frame.name)
+        return interval is not None and frame.stamp + interval > stamp + STAMP_EPS
+
+    def _frames_for(self, obs: RobotObservation) -> dict[str, CameraFrame]:
+        """Lockstep: the frames for `obs`, once every camera's is current or after `frame_wait`."""
+        stamp = obs.stamp
+        deadline = time.monotonic() + self.frame_wait
+        with self._cv:
+            while True:
+                frames = dict(self._frames)
+                stale = [c for c in self.cameras if not self.current(frames.get(c), stamp)]
+                left = deadline - time.monotonic()
+                if not stale or left <= 0.0 or self.stopping:
+                    break
+                self._cv.wait(min(left, WAIT_POLL_S))
+        if stale and not self.stopping:
+            self.frame_timeouts += 1
+            if self.frame_timeouts in (1, 10, 100) or self.frame_timeouts % 1000 == 0:
+                have = {c: round(frames[c].stamp, 6) for c in stale if c in frames}
+                log.warning(
+                    "%s: no current frame of t=%.6f s from %s within %.2f s (newest: %s): stepping with the newest "
+                    "frames, holding while a camera has none (%d so far)",
+                    self.name,
+                    stamp,
+                    stale,
+                    self.frame_wait,
+                    have or "none",
+                    self.frame_timeouts,
+                )
+        return frames
+
+    def _step(self, obs: RobotObservation, frames: dict[str, CameraFrame] | None = None) -> None:
+        """One policy step on `obs` with `frames` (default: the newest of each camera)."""
+        if self._reset_pending:
+            self._reset()
         if self._hold_pose is None:
             self._hold_pose = obs.arm.tcp_pose
-        if self._reset_pending:
-            self._reset_pending = False
-            self.policy.reset()
-            self.resets += 1
         edge = self.holds.take()
         if edge is not None:
             log.warning(
@@ -168,7 +260,9 @@ class PolicyNode(Node):
         if not self._claimed:
             self._claim(CommandKind.CLAIM, obs.stamp)
         self.steps += 1
-        frames = self._frames
+        if frames is None:
+            with self._cv:
+                frames = dict(self._frames)
         missing = [c for c in self.cameras if c not in frames]
         if missing:
             self.waiting += 1
@@ -231,6 +325,7 @@ class PolicyNode(Node):
             "policy.standing": self.standing,
             "policy.waiting": self.waiting,
             "policy.errors": self.errors,
+            "policy.frame_timeouts": self.frame_timeouts,
             "policy.resets": self.resets,
             "policy.infer_max_ms": round(self.infer_max_s * 1e3),
             "controller.holds": self.holds.holds,
@@ -269,7 +364,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lockstep",
         action="store_true",
-        help="the controller runs lockstep: answer every step (hold the start pose until the cameras speak)",
+        help="the controller runs lockstep: answer every step, with frames of its state (hold until the cameras speak)",
+    )
+    p.add_argument(
+        "--frame-wait",
+        type=float,
+        default=FRAME_WAIT_S,
+        help="lockstep: wall s a step waits for its state's frames, then steps with the newest",
     )
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument(
@@ -314,6 +415,7 @@ def _build(args: argparse.Namespace, config: ImpactConfig) -> PolicyNode:
         name=args.name,
         rate=args.rate,
         every_step=args.lockstep,
+        frame_wait=args.frame_wait,
         transport=node_transport(config, args),
         handle_signals=True,
     )

@@ -210,7 +210,10 @@ class RecorderNode(Node):
         done.wait(timeout)
 
     def counters(self) -> dict[str, int]:
-        return {**super().counters(), **{f"recorder.{k}": v for k, v in self.counts.items()}}
+        """Health counters: this run's counts, and `recorder.episodes`, the dataset's total
+        (resumed episodes included): where a restarted teleop node continues its numbering."""
+        own = {f"recorder.{k}": v for k, v in self.counts.items()}
+        return {**super().counters(), **own, "recorder.episodes": self.writer.num_episodes}
 
     def on_stop(self) -> None:
         """Finish the queue, drop an unfinished episode, finalize the dataset."""

@@ -20,6 +20,14 @@ when the node started. Without it such steps send nothing, so the controller's w
 sees a device that stopped producing samples. Episode events (`EpisodeEvent` START / RETAIN /
 DISCARD on ``episode``) come from the operator; when it finishes, the node exits 0.
 
+Episode numbering continues across restarts: ``--episode N`` sets the first episode's index;
+without it the index is a dataset's count, ``--dataset DIR`` (``total_episodes`` in its LeRobot
+v3.0 ``meta/info.json``: the index its next saved episode gets), or else a running recorder's:
+before its first step the node listens up to `RECORDER_WAIT_S` on ``health`` for a recorder's
+counters (``recorder.episodes``, the episodes in its dataset, resumed ones included; from a
+recorder that reports only ``recorder.saved``, this run's saves, that, with a warning) and
+starts at 0 when none speaks.
+
 With a person's device (``keyboard``, ``spacemouse``) the node draws the teleop screen
 (`impact_hal.teleop.tui`): the key map, clutch, gripper, episode, the controller's holds (from
 ``diagnostics`` and ``health``), k_st and |F|; without a TTY it logs one line per change instead
@@ -40,10 +48,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from impact_hal.errors import ConfigError
@@ -68,7 +78,7 @@ if TYPE_CHECKING:
     from impact_hal.config import ImpactConfig
     from impact_hal.transport.session import TransportConfig
 
-__all__ = ["PACES", "TeleopNode", "main"]
+__all__ = ["PACES", "TeleopNode", "dataset_episodes", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +86,25 @@ PACES = ("state", "wall")
 MIN_RATE, MAX_RATE = 1.0, 1000.0
 FLUSH_S = 0.3  # s to let the last episode event leave before closing the session
 REANCHOR_S = 0.5  # s of backend time between two re-anchors while the controller keeps holding
+RECORDER_WAIT_S = 1.5  # wall s to listen for a recorder's count before the first step (3 health periods)
+RECORDER_EPISODES = "recorder.episodes"  # its dataset's episodes (resumed ones included)
+RECORDER_SAVED = "recorder.saved"  # the episodes it saved this run
+
+
+def dataset_episodes(root: str | Path) -> int:
+    """``total_episodes`` of the LeRobot v3.0 dataset at `root` (``meta/info.json``): the index
+    of the next episode it saves. ConfigError when there is no such dataset."""
+    path = Path(root) / "meta" / "info.json"
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"--dataset {root}: no LeRobot dataset there ({path} does not exist)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"--dataset {root}: cannot read {path}: {exc}") from None
+    n = info.get("total_episodes") if isinstance(info, dict) else None
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ConfigError(f"--dataset {root}: {path} has no total_episodes count (got {n!r})")
+    return n
 
 
 class TeleopNode(Node):
@@ -91,7 +120,8 @@ class TeleopNode(Node):
         pace: str = "state",
         every_step: bool = False,
         max_seconds: float = 0.0,
-        episode: int = 0,
+        episode: int | None = 0,
+        recorder_wait: float = RECORDER_WAIT_S,
         transport: TransportConfig | None = None,
         handle_signals: bool = False,
         screen: bool = True,
@@ -106,7 +136,12 @@ class TeleopNode(Node):
         self.pace = pace
         self.every_step = every_step
         self.max_seconds = float(max_seconds)
-        self.episode = int(episode)
+        # None: continue from a running recorder's count, learnt before the first step (module docstring)
+        self.episode = 0 if episode is None else int(episode)
+        self._episode_pending = episode is None
+        self.recorder_wait = float(recorder_wait)
+        self._recorder_count: tuple[str, int] | None = None  # (counter, value) of the highest report
+        self._recorder_heard = threading.Event()
         self.steps = 0
         self.targets = 0
         self.finished = False
@@ -131,8 +166,8 @@ class TeleopNode(Node):
             self._tui = TeleopTUI(device.bindings())
         self.subscribe(keys.state(robot), RobotObservation, self._on_state)
         self.subscribe(keys.diagnostics(robot), ControllerDiagnostics, self._on_diagnostics)
-        if self._tracker is not None:
-            self.subscribe(keys.health(robot), Health, self._tracker.on_health)
+        if self._tracker is not None or self._episode_pending:
+            self.subscribe(keys.health(robot), Health, self._on_health)
         self._target_pub = self.publisher(keys.target(robot), ImpedanceTarget)
         self._command_pub = self.publisher(keys.command(robot), CommandClaim, source=self._target_pub.source)
         self._episode_pub = self.publisher(keys.episode(robot), EpisodeEvent)
@@ -140,6 +175,42 @@ class TeleopNode(Node):
     def _on_state(self, obs: RobotObservation) -> None:
         self._obs = obs
         self._obs_event.set()
+
+    def _on_health(self, health: Health) -> None:
+        if self._tracker is not None:
+            self._tracker.on_health(health)
+        if not self._episode_pending:
+            return
+        counters = health.as_dict()
+        name = next((n for n in (RECORDER_EPISODES, RECORDER_SAVED) if n in counters), None)
+        if name is None:
+            return
+        seen = self._recorder_count
+        if seen is None or (name == RECORDER_EPISODES, counters[name]) > (seen[0] == RECORDER_EPISODES, seen[1]):
+            self._recorder_count = (name, counters[name])  # the dataset's count over this run's, then the highest
+        self._recorder_heard.set()
+
+    def _first_episode(self) -> None:
+        """Set the first episode's index from the recorder's count heard so far (or 0)."""
+        self._episode_pending = False
+        seen = self._recorder_count
+        if seen is None:
+            log.info("%s: no recorder reported its count: the first episode is %d", self.name, self.episode)
+            return
+        name, count = seen
+        self.episode = count
+        if self._tracker is not None:
+            self._tracker.start_episode_at(count)
+        if name == RECORDER_SAVED:
+            log.warning(
+                "%s: episode numbering continues from %d, the episodes the recorder saved this run (it reports no "
+                "%s: a resumed dataset may hold more; pass --dataset or --episode)",
+                self.name,
+                count,
+                RECORDER_EPISODES,
+            )
+        else:
+            log.info("%s: episode numbering continues from the recorder's count: %d", self.name, count)
 
     def _on_diagnostics(self, diag: ControllerDiagnostics) -> None:
         self.holds.on_diagnostics(diag)
@@ -151,6 +222,11 @@ class TeleopNode(Node):
     def spin(self) -> None:
         if self._tui is not None:
             self._tui.start()
+        if self._episode_pending:
+            deadline = time.monotonic() + self.recorder_wait
+            while not self._recorder_heard.is_set() and not self.stopping and time.monotonic() < deadline:
+                self._recorder_heard.wait(0.05)
+            self._first_episode()
         if self.pace == "state":
             self._spin_state()
         else:
@@ -185,6 +261,8 @@ class TeleopNode(Node):
                 deadline = time.monotonic()
 
     def _step(self, obs: RobotObservation) -> None:
+        if self._episode_pending:  # stepped without `spin` (tests): what was heard so far
+            self._first_episode()
         if self._t_first is None:
             self._t_first = obs.stamp
             self._hold_pose = obs.arm.tcp_pose
@@ -321,7 +399,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=None, help="scene and operator seed (default: the config's)")
     p.add_argument("--max-seconds", type=float, default=0.0, help="end the episode after this backend time (0: never)")
-    p.add_argument("--episode", type=int, default=0, help="index of the first episode")
+    first = p.add_mutually_exclusive_group()
+    first.add_argument(
+        "--episode", type=int, default=None, help="index of the first episode (default: a recorder's count, or 0)"
+    )
+    first.add_argument(
+        "--dataset", default=None, help="continue the episode numbering of this LeRobot dataset (its total_episodes)"
+    )
     p.add_argument(
         "--screen",
         choices=("auto", "off"),
@@ -333,6 +417,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _build(args: argparse.Namespace, config: ImpactConfig) -> TeleopNode:
     seed = args.seed if args.seed is not None else int(config.backend.options.get("seed", 0))
+    if args.episode is not None and args.episode < 0:
+        raise ConfigError(f"--episode must be >= 0, got {args.episode}")
+    episode = dataset_episodes(args.dataset) if args.dataset is not None else args.episode
     operator = make_operator(args.operator, config, args.rate, seed)
     return TeleopNode(
         operator,
@@ -342,7 +429,7 @@ def _build(args: argparse.Namespace, config: ImpactConfig) -> TeleopNode:
         pace=args.pace,
         every_step=args.lockstep,
         max_seconds=args.max_seconds,
-        episode=args.episode,
+        episode=episode,
         transport=node_transport(config, args),
         handle_signals=True,
         screen=args.screen != "off",
