@@ -210,11 +210,14 @@ def test_scene_drawer_logs_bodies_from_the_description_and_the_ink_on_change() -
     counts = {p: len(a[0].centers.as_arrow_array()) for p, a, _ in rec.calls}
     assert counts == {"world/scene/ink": n - n // 2, "world/scene/ink_erased": n // 2}
 
-    blind, rec = SceneDrawer(scene, ink=False), _Rec()  # the monitor node: it cannot tell which ink is gone
+    blind, rec = SceneDrawer(scene, ink=False), _Rec()  # the monitor node before any task state
     blind.log_static(rec)
-    blind.log_ink(rec, [True] * n)
-    assert not any("ink" in p for p, _, _ in rec.calls)
+    assert not any("ink" in p for p, _, _ in rec.calls)  # it cannot tell yet which ink is gone
     assert any(p == "world/scene/whiteboard" for p, _, _ in rec.calls)
+    rec.calls.clear()
+    blind.log_ink(rec, [True] * n)  # a mask (a TaskState from the controller): now it can
+    counts = {p: len(a[0].centers.as_arrow_array()) for p, a, _ in rec.calls}
+    assert counts == {"world/scene/ink": 0, "world/scene/ink_erased": n}
 
 
 def test_trail_logs_its_tail_at_checkpoints_and_keeps_the_head_short() -> None:
@@ -425,3 +428,59 @@ def test_monitor_node_draws_robot_scene_and_faults_from_zenoh(tmp_path: Path) ->
     reader = rc.RrdReader(out)
     paths = set(reader.store(store=reader.recordings()[0]).schema().entity_paths())
     assert {"/world/robot/panda_hand", "/world/scene/eraser", "/events/faults", "/stiffness/k_st"} <= paths
+
+
+def test_monitor_node_draws_task_progress_and_ink_from_task_state(tmp_path: Path) -> None:
+    """The controller's `TaskState` over Zenoh: the monitor logs the erased fraction and the
+    insertion depth on the progress panel, draws the ink from the mask (none before it), and puts
+    the success edge on the timeline, through the demo's `MonitorView.log_task`."""
+    pytest.importorskip("zenoh")
+    pytest.importorskip("rerun")
+    import time
+
+    import rerun.chunk as rc
+    from test_nodes_util import wait_for
+
+    from impact_hal.monitor.recording import MonitorView
+    from impact_hal.nodes.monitor import MonitorNode
+    from impact_hal.transport import keys
+    from impact_hal.transport.messages import TaskState
+    from impact_hal.transport.node import Node
+    from impact_hal.transport.session import TransportConfig, free_port
+
+    transport = TransportConfig(port=free_port())
+    out = tmp_path / "task.rrd"
+    scene = build_scene("wipe", 0)
+    view = MonitorView("task_test", save=out, scene=scene, robot=False, ink=False)
+    logged: list[tuple[str, Any]] = []
+    log_task, log_ink = view.log_task, view._scene.log_ink  # type: ignore[union-attr]
+    view.log_task = lambda state: (logged.append(("task", dict(state))), log_task(state))[1]  # type: ignore[method-assign]
+    view._scene.log_ink = lambda rec, mask: (logged.append(("ink", tuple(mask))), log_ink(rec, mask))[1]  # type: ignore[union-attr,method-assign]
+    monitor = MonitorNode(view, "taskbot", scene=scene, rate=30.0, transport=transport)
+    src = Node("src", "taskbot", transport=transport, health_period=None)
+    n = len(view._scene.cells)  # type: ignore[union-attr]
+    try:
+        pub = src.publisher(keys.task("taskbot"), TaskState)
+        assert wait_for(pub.matched, 10.0)
+        for i in range(5):
+            mask = tuple(j < i * n // 4 for j in range(n))
+            pub.put(TaskState(0.1 * i, "wipe", i == 4, sum(mask) / n, mask))
+            assert wait_for(
+                lambda i=i: monitor._task is not None and monitor._task.stamp == pytest.approx(0.1 * i), 5.0
+            )
+            monitor.tick()
+        monitor.tick()  # nothing new: nothing drawn again
+        time.sleep(0.05)
+        monitor.on_stop()
+    finally:
+        src.close()
+        monitor.close()
+    assert monitor.drawn["task"] == 5
+    fractions = [s["erased_fraction"] for k, s in logged if k == "task"]
+    assert fractions == pytest.approx([0.0, 0.25, 0.5, 0.75, 1.0], abs=1.0 / n)
+    masks = [m for k, m in logged if k == "ink"]
+    assert len(masks) == 5 and sum(masks[-1]) == n and sum(masks[2]) == 2 * n // 4
+    reader = rc.RrdReader(out)
+    paths = set(reader.store(store=reader.recordings()[0]).schema().entity_paths())
+    assert {"/task/erased_fraction", "/world/scene/ink", "/world/scene/ink_erased", "/events/task"} <= paths
+    assert not any("insertion_depth" in s for k, s in logged if k == "task")  # no plug in this scene

@@ -485,3 +485,45 @@ def test_summary_is_written_first_and_a_closed_stdout_is_survived(tmp_path: Path
 
     summary = json.loads(out.read_text())
     assert summary["node"] == "controller" and summary["ticks"] >= 250
+
+
+def test_task_state_is_published_in_simulation_at_its_rate_and_at_stop(port: int, probe: Node) -> None:
+    """The scene's task state on ``task`` (docs/wire.md): erased fraction and ink cells of the wipe
+    scene every 0.1 s of backend time, then the end state at stop; a mock (no scene) sends none."""
+    pytest.importorskip("mujoco")
+    from impact_hal.config import ImpactConfig, load_config
+    from impact_hal.transport.messages import TaskState
+
+    with pytest.raises(ConfigError, match="task_rate"):
+        ControllerOptions(task_rate=-1.0)
+    got: list[TaskState] = []
+    probe.subscribe(keys.task(ROBOT), TaskState, got.append)
+    config = dataclasses.replace(load_config(WIPE), cameras=())
+    options = ControllerOptions(camera_fps=0.0, progress=0.0, task_rate=10.0)
+    node = ControllerNode(config, options, name="ctrl_task", transport=TransportConfig(port=port))
+    try:
+        assert wait_for(node._task_pub.matched, 10.0)  # type: ignore[union-attr]
+        for _ in range(250):  # 0.25 s at 1 kHz: samples at 0.001, 0.1 and 0.2 s
+            node.tick()
+        assert wait_for(lambda: len(got) >= 3, 5.0)
+    finally:
+        node.on_stop()
+        node.close()
+    assert wait_for(lambda: len(got) >= 4, 5.0)  # and the end state
+    time.sleep(0.05)
+    assert len(got) == 4, [m.stamp for m in got]
+    assert [m.stamp for m in got] == pytest.approx([0.001, 0.101, 0.201, 0.251], abs=1.5e-3)
+    for m in got:
+        assert m.task == "wipe" and not m.success and m.insertion_depth is None and not m.inserted
+        assert m.erased_fraction == 0.0 and len(m.ink_erased) > 0 and not any(m.ink_erased)  # nothing wiped yet
+    mock = ControllerNode(
+        dataclasses.replace(ImpactConfig(robot=ROBOT), cameras=()),
+        ControllerOptions(camera_fps=0.0, progress=0.0),
+        name="ctrl_mock",
+        transport=TransportConfig(port=port),
+    )
+    try:
+        assert mock._task_pub is None  # no scene, no task state (as on a real robot)
+    finally:
+        mock.on_stop()
+        mock.close()

@@ -51,12 +51,18 @@ class _Source:
         for pub in (self.state, self.diag, self.target, self.wrist, self.back, self.episode):
             assert wait_for(pub.matched, 20.0)
 
-    def __call__(self, ep: int, end: EpisodeKind | None, t0: float) -> None:
+    def __call__(
+        self, ep: int, end: EpisodeKind | None, t0: float, clutch: dict[int, EpisodeKind] | None = None
+    ) -> None:
+        """One episode; `clutch` maps a state index to the PAUSE / RESUME the teleop node sends
+        there (before that step's target, stamped with its state)."""
         tcp = default_model().fk(PANDA_HOME)
         self.episode.put(EpisodeEvent(EpisodeKind.START, ep, t0, "wipe"))
         time.sleep(0.05)
         for i in range(200):  # 1 s of a 5 ms state stream -> 50 frames (sample-and-hold)
             t = t0 + 0.005 * i
+            if clutch and i in clutch:
+                self.episode.put(EpisodeEvent(clutch[i], ep, t, "wipe"))
             if i % 4 == 0:
                 self.diag.put(_diag(t, 200.0 + i))
                 self.target.put(ImpedanceTarget(tcp, gripper=GripperCommand(0.03), stamp=t))
@@ -138,3 +144,37 @@ def test_recorder_process_finalizes_on_sigterm(tmp_path: Path) -> None:
     assert proc.returncode == 0, err
     with LeRobotDatasetReader(out) as ds:
         assert ds.num_episodes == 1 and 45 <= ds.num_frames <= 50
+
+
+def test_recorder_node_cuts_clutch_pauses_as_impact_record(tmp_path: Path) -> None:
+    """PAUSE at 0.3 s and RESUME at 0.6 s of the episode: the 15 frames whose target was made
+    while the clutch was released are cut, and the time line closes over the gap (every step
+    1 / fps, as `EpisodeRecorder` writes it)."""
+    pytest.importorskip("zenoh")
+    from impact_hal.dataset import LeRobotDatasetReader
+    from impact_hal.nodes.recorder import RecorderNode
+    from impact_hal.transport.node import Node
+    from impact_hal.transport.session import TransportConfig, free_port
+
+    transport = TransportConfig(port=free_port())
+    out = tmp_path / "ds"
+    cams = (("wrist", H, W), ("back", H, W))
+    rec = RecorderNode(out, ROBOT, cameras=cams, fps=50, task="wipe", transport=transport)
+    src = Node("src", ROBOT, transport=transport, health_period=None)
+    try:
+        run = _Source(src)
+        run(0, EpisodeKind.RETAIN, 10.0, {60: EpisodeKind.PAUSE, 120: EpisodeKind.RESUME})
+        assert wait_for(lambda: rec.counts["saved"] == 1, 20.0)
+        rec.flush()
+        assert rec.counts["failed"] == 0 and rec.counts["dropped"] == 0
+        assert 14 <= rec.counts["cut"] <= 16, rec.counts  # 0.30-0.58 s: 15 targets, each held one frame
+    finally:
+        src.close()
+        rec.on_stop()
+        rec.close()
+    with LeRobotDatasetReader(out) as ds:
+        rows = ds.episode(0)
+    n = len(rows["timestamp"])
+    assert 45 - 16 <= n <= 50 - 14 and n + rec.counts["cut"] <= 50
+    assert np.allclose(np.diff(rows["timestamp"]), 0.02, atol=1e-4)  # the pause is cut out of the time line
+    assert rows["timestamp"][-1] - rows["timestamp"][0] == pytest.approx(0.02 * (n - 1), abs=1e-4)

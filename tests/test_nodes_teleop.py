@@ -417,3 +417,82 @@ def test_teleop_takes_the_dataset_count_of_a_running_recorder(caplog: pytest.Log
         assert alone.episode == 0 and not alone._episode_pending and time.monotonic() - t0 < 2.0
     finally:
         alone.close()
+
+
+class _Clutching(TeleopDevice):
+    """The clutch held, released at 0.3 s, engaged again at 0.5 s, retain pressed at 0.82 s."""
+
+    backend = "test"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.t = 0.0
+
+    def _read(self) -> TeleopSample:
+        self.t += 0.02
+        held = self.t < 0.3 - 1e-9 or self.t >= 0.5 - 1e-9
+        return TeleopSample(
+            Pose([0.1 * self.t, 0.0, 0.0]), clutch=held, trigger=0.0, stamp=self.t, retain=self.t > 0.81
+        )
+
+
+def test_teleop_puts_the_clutch_on_the_wire_as_pause_and_resume() -> None:
+    """Inside an episode a released clutch is PAUSE and its engagement RESUME, stamped with the
+    step's state and sent before the step's target (docs/wire.md); a device without clutch edges
+    sends only START and the end."""
+    pytest.importorskip("zenoh")
+    from impact_hal.nodes.teleop import TeleopNode
+    from impact_hal.transport import keys
+    from impact_hal.transport.messages import EpisodeEvent
+    from impact_hal.transport.node import Node
+    from impact_hal.transport.session import TransportConfig, free_port
+
+    transport = TransportConfig(port=free_port())
+    op = ClutchOperator(_Clutching(), ClutchMapper(), task="push", episodes=1)
+    node = TeleopNode(op, "clutchbot", transport=transport, screen=False)
+    probe = Node("probe", "clutchbot", transport=transport, health_period=None)
+    try:
+        got: list[EpisodeEvent] = []
+        probe.subscribe(keys.episode("clutchbot"), EpisodeEvent, got.append)
+        assert wait_for(node._episode_pub.matched, 10.0)
+        home = default_model().fk(PANDA_HOME)
+        for i in range(1, 50):
+            node._step(_obs(0.02 * i, home))
+            if node.finished:
+                break
+        assert wait_for(lambda: len(got) == 4, 3.0), got
+        assert [e.kind for e in got] == [EpisodeKind.START, EpisodeKind.PAUSE, EpisodeKind.RESUME, EpisodeKind.RETAIN]
+        assert [e.stamp for e in got] == pytest.approx([0.02, 0.30, 0.50, 0.82])
+        assert {e.episode for e in got} == {0} and {e.task for e in got} == {"push"}
+        assert node.counters()["episode.pauses"] == 1 and node.episode == 1
+    finally:
+        probe.close()
+        node.close()
+
+
+def test_teleop_node_tells_the_operator_when_the_task_succeeds(caplog: pytest.LogCaptureFixture) -> None:
+    """A remote operator sees success: the controller's TaskState edges become log lines."""
+    pytest.importorskip("zenoh")
+    import logging
+
+    from impact_hal.nodes.teleop import TeleopNode
+    from impact_hal.transport import keys
+    from impact_hal.transport.messages import TaskState
+    from impact_hal.transport.node import Node
+    from impact_hal.transport.session import TransportConfig, free_port
+
+    caplog.set_level(logging.INFO, logger="impact_hal.nodes.teleop")
+    transport = TransportConfig(port=free_port())
+    node = TeleopNode(_Late(), "taskbot", transport=transport, screen=False)
+    probe = Node("probe", "taskbot", transport=transport, health_period=None)
+    try:
+        pub = probe.publisher(keys.task("taskbot"), TaskState)
+        assert wait_for(pub.matched, 10.0)
+        for t, done in ((1.0, False), (1.1, False), (1.2, True), (1.3, True)):
+            pub.put(TaskState(t, "plug", done, None, (), 0.012 if done else 0.002, done))
+            assert wait_for(lambda done=done: node.task_success is done, 3.0)
+    finally:
+        probe.close()
+        node.close()
+    lines = [r.getMessage() for r in caplog.records if "task plug" in r.getMessage()]
+    assert lines == ["teleop: task plug: success at t=1.200 s, plug 12.0 mm deep"]

@@ -43,7 +43,7 @@ def test_every_type_round_trips_exactly(msg: object) -> None:
 
 
 def test_all_types_registered() -> None:
-    assert len(codec.MESSAGE_TYPES) == len(TypeId) == 14
+    assert len(codec.MESSAGE_TYPES) == len(TypeId) == 15
     for cls in codec.MESSAGE_TYPES:
         assert codec._BY_ID[codec.type_id_of(cls)][0] is cls
 
@@ -185,6 +185,38 @@ def test_command_claim_round_trips_and_rejects_bad_fields() -> None:
     for kwargs in ({"kind": 9}, {"kind": CommandKind.CLAIM, "stamp": math.nan}, {"kind": 1, "node": "a/b"}):
         with pytest.raises(ValidationError):
             CommandClaim(**kwargs)  # type: ignore[arg-type]
+
+
+def test_task_state_round_trips_and_validates() -> None:
+    from impact_hal.transport.messages import TaskState
+
+    wipe = TaskState.from_task_state(
+        4.0, "wipe", False, {"scene": "wipe", "erased_fraction": 0.5, "ink_erased": (True, False) * 9}
+    )
+    assert wipe.insertion_depth is None and not wipe.inserted and len(wipe.ink_erased) == 18
+    plug = TaskState.from_task_state(5.0, "plug", True, {"plug_inserted": True, "insertion_depth": 0.012})
+    assert plug.erased_fraction is None and plug.ink_erased == () and plug.inserted
+    for msg in (wipe, plug, TaskState(0.0, "")):
+        data = encode(msg)
+        assert same(decode(data, TaskState), msg)
+        assert decode(data).as_task_state() == msg.as_task_state()
+    assert len(encode(wipe)) == HEADER_SIZE + 24 + 4 + 3  # 18 cells: a 3-byte mask
+    assert wipe.as_task_state()["ink_erased"] == wipe.ink_erased and "insertion_depth" not in wipe.as_task_state()
+    bad: list[dict[str, object]] = [
+        {"erased_fraction": 1.5},
+        {"erased_fraction": -0.1},
+        {"erased_fraction": math.nan},
+        {"ink_erased": (True,)},  # cells without a fraction
+        {"erased_fraction": 0.5, "ink_erased": (1, 0)},  # not bools
+        {"inserted": True},  # no plug
+        {"insertion_depth": -0.001},
+        {"success": 1},
+        {"stamp": math.inf},
+        {"task": "x" * 256},
+    ]
+    for kwargs in bad:
+        with pytest.raises(ValidationError):
+            TaskState(**{"stamp": 1.0, "task": "wipe", **kwargs})  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------ fuzzing

@@ -19,6 +19,7 @@ from impact_hal.transport.messages import (
     Health,
     RobotObservation,
     Status,
+    TaskState,
 )
 from impact_hal.types import (
     ArmState,
@@ -158,6 +159,22 @@ episodes = st.builds(
 
 claims = st.builds(CommandClaim, st.sampled_from(list(CommandKind)), stamps, st.one_of(st.just(""), names))
 
+
+@st.composite
+def task_states(draw: st.DrawFn) -> TaskState:
+    ink = draw(st.booleans())
+    plug = draw(st.booleans())
+    return TaskState(
+        draw(stamps),
+        draw(st.text(max_size=20)),
+        draw(st.booleans()),
+        draw(st.floats(0.0, 1.0)) if ink else None,
+        tuple(draw(st.lists(st.booleans(), max_size=40))) if ink else (),
+        draw(nonneg) if plug else None,
+        draw(st.booleans()) if plug else False,
+    )
+
+
 any_message = st.one_of(
     poses,
     twists,
@@ -173,6 +190,7 @@ any_message = st.one_of(
     healths,
     episodes,
     claims,
+    task_states(),
 )
 
 

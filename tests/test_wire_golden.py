@@ -38,6 +38,7 @@ from impact_hal.transport.messages import (
     Fault,
     Health,
     Status,
+    TaskState,
 )
 from impact_hal.transport.messages import RobotObservation as Obs
 from impact_hal.types import (
@@ -71,10 +72,12 @@ ALLOWED_FLAGS = {
     "Health": 0,
     "EpisodeEvent": 0,
     "CommandClaim": 0,
+    "TaskState": 0b1111,
 }
 
 # Binary-exact values where possible, so every other language reads the same numbers.
 Q = [0.5, -0.5, 0.5, 0.5]  # a unit quaternion, every component non-zero
+INK = (True, False, True, True, False, False, False, True, False, True, False)  # 11 cells: a 2-byte mask
 
 
 def _arm() -> ArmState:
@@ -143,6 +146,13 @@ def _cases() -> dict[str, Callable[[], Any]]:
             "recorder", Status.DEGRADED, 12.5, 5.0, {"target.rx": 3, "frames": 2**40}, "slow disk"
         ),
         "episode_event": lambda: EpisodeEvent(EpisodeKind.RETAIN, 4, 9.0, "wipe the whiteboard"),
+        "episode_event_pause": lambda: EpisodeEvent(EpisodeKind.PAUSE, 4, 9.5, "wipe the whiteboard"),
+        "episode_event_resume": lambda: EpisodeEvent(EpisodeKind.RESUME, 4, 10.25, "wipe the whiteboard"),
+        "task_state": lambda: TaskState(2.5, ""),
+        "task_state_ink": lambda: TaskState(2.5, "wipe", False, 0.375, INK),
+        "task_state_ink_success": lambda: TaskState(40.0, "wipe", True, 1.0, (True,) * len(INK)),
+        "task_state_plug": lambda: TaskState(3.0, "plug", False, None, (), 0.0046875),
+        "task_state_plug_inserted_success": lambda: TaskState(30.0, "plug", True, None, (), 0.0125, True),
         "command_claim": lambda: CommandClaim(CommandKind.CLAIM, 6.5, "teleop"),
         "command_release": lambda: CommandClaim(CommandKind.RELEASE, 7.0, ""),
         "controller_diagnostics": lambda: _diagnostics(False),
@@ -211,6 +221,7 @@ def test_every_case_is_checked_in(golden: dict[str, Any]) -> None:
     assert {f for t, f in covered if t == "TeleopSample"} == set(range(8))
     assert {f for t, f in covered if t == "ImpedanceTarget"} == {0, 1, 2, 3, 4, 5}
     assert {f for t, f in covered if t == "RobotObservation"} == {0, 1, 3}
+    assert {f for t, f in covered if t == "TaskState"} == {0, 2, 3, 4, 13}
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -261,6 +272,7 @@ def test_reserved_fields_must_be_zero(golden: dict[str, Any]) -> None:
         "robot_observation": [(HEADER_SIZE + 4, "<I")],
         "controller_diagnostics": [(HEADER_SIZE + 4, "<I")],
         "command_claim": [(HEADER_SIZE + 2, "<H"), (HEADER_SIZE + 4, "<I")],
+        "task_state_ink": [(HEADER_SIZE + 3, "<B"), (HEADER_SIZE + 4, "<I")],
     }
     for name, places in offsets.items():
         for offset, fmt in places:
@@ -278,6 +290,29 @@ def test_camera_pixel_encoding_and_sizes(golden: dict[str, Any]) -> None:
         bad = bytearray(data)
         struct.pack_into("<H", bad, offset, 0)
         _rejected(bad, "invalid")
+
+
+def test_task_state_absent_fields_and_mask_padding_must_be_zero(golden: dict[str, Any]) -> None:
+    """A field whose flag is clear is 0 on the wire, and so are the ink mask's unused bits."""
+    plug = bytearray.fromhex(golden["cases"]["task_state_plug"]["hex"])
+    struct.pack_into("<d", plug, HEADER_SIZE + 8, 0.5)  # an erased fraction without the ink flag
+    _rejected(plug, "invalid")
+    plug = bytearray.fromhex(golden["cases"]["task_state_plug"]["hex"])
+    struct.pack_into("<H", plug, HEADER_SIZE, 3)  # ink cells without the ink flag (and no mask bytes)
+    _rejected(plug, "invalid")
+    ink = bytearray.fromhex(golden["cases"]["task_state_ink"]["hex"])
+    struct.pack_into("<d", ink, HEADER_SIZE + 16, 0.01)  # a depth without the plug flag
+    _rejected(ink, "invalid")
+    ink = bytearray.fromhex(golden["cases"]["task_state_ink"]["hex"])
+    ink[-1] |= 0x80  # bit 15 of the mask: past the 11 cells
+    _rejected(ink, "invalid")
+    ink = bytearray.fromhex(golden["cases"]["task_state_ink"]["hex"])
+    struct.pack_into("<H", ink, 6, golden["cases"]["task_state_ink"]["flags"] | 1 << 3)  # inserted, no plug
+    _rejected(ink, "flags")
+    ink = bytearray.fromhex(golden["cases"]["task_state_ink"]["hex"])
+    assert len(ink) == HEADER_SIZE + 24 + len("wipe") + 2  # 11 cells in 2 bytes
+    assert ink[-2:] == bytes([0x8D, 0x02])  # cell i is bit i % 8 of byte i // 8 (LSB first)
+    _rejected(ink[:-1], "length")
 
 
 # ------------------------------------------------------------ the sending side's limits

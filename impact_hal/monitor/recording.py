@@ -124,8 +124,9 @@ class _Trail:
 class MonitorView:
     """A rerun recording of one robot with the monitor's blueprint. `save`, `spawn` and `serve`
     pick where it goes; `scene` (the engine-neutral description) adds the bodies, and the ink
-    unless `ink` is False (a source that cannot tell which ink is gone should not draw it as
-    still there); `robot` False leaves the arm's meshes out."""
+    at the start unless `ink` is False (a source that cannot tell yet which ink is gone should
+    not draw it as still there: it appears with the first `log_task` that carries its mask);
+    `robot` False leaves the arm's meshes out."""
 
     def __init__(
         self,
@@ -289,7 +290,8 @@ class MonitorView:
         )
 
     def log_task(self, task_state: Mapping[str, Any]) -> None:
-        """Task progress from a backend's `task_state()`: erased fraction and ink, insertion depth."""
+        """Task progress from a backend's `task_state()` (or a `TaskState` message's
+        `as_task_state()`): erased fraction and ink, insertion depth."""
         if "erased_fraction" in task_state:
             self.log_scalar(f"{bp.TASK}/erased_fraction", float(task_state["erased_fraction"]))
         if "insertion_depth" in task_state:

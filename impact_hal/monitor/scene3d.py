@@ -8,8 +8,9 @@ The wipe task's ink is drawn as flat cells on the board, ``world/scene/ink`` (st
 Where free-body poses come from: the in-process demo reads them from the simulator
 (`Robot.object_pose`); a monitor on Zenoh only hears the robot, so `GraspFollower` moves a body
 with the hand while the gripper holds it (picked by the grasp pose nearest the TCP at closing)
-and leaves it where it was released. Nor does it hear which ink is gone, so it draws no ink
-(``ink=False``): the cameras show the board.
+and leaves it where it was released. Which ink is gone it hears from the controller's
+`TaskState` in simulation; until a mask arrives (and never from a real robot) it draws no ink
+(``ink=False``: ink that may be gone is not drawn as still there).
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ def _transform(rr: Any, pose: Pose) -> Any:
 
 
 class SceneDrawer:
-    """Logs a `Scene`'s bodies (static geometry), free-body poses and the ink's erasure."""
+    """Logs a `Scene`'s bodies (static geometry), free-body poses and the ink's erasure. `ink`
+    False: no ink at the start (the source cannot tell yet which is gone), only from a mask."""
 
     def __init__(self, scene: Scene, root: str = SCENE_ROOT, *, ink: bool = True) -> None:
         self.scene = scene
@@ -95,11 +97,13 @@ class SceneDrawer:
         rec.log(f"{self.root}/{name}", _transform(rr, pose))
 
     def log_ink(self, rec: Any, erased: Sequence[bool]) -> None:
-        """The ink cells, split into still there and erased; logged only when the mask changes."""
+        """The ink cells, split into still there and erased; logged only when the mask changes.
+        A mask is drawn even with ``ink=False`` (which only leaves the unknown start undrawn):
+        whoever passes one knows which ink is gone."""
         import rerun as rr
 
         mask = tuple(bool(e) for e in erased)
-        if not self.ink or mask == self._erased or len(mask) != len(self.cells) or self.scene.wipe is None:
+        if mask == self._erased or len(mask) != len(self.cells) or self.scene.wipe is None:
             return
         self._erased = mask
         on = np.array(mask, dtype=bool)

@@ -10,7 +10,10 @@
 - publishes ``state`` (`RobotObservation`, every `state_rate` Hz of the backend clock, 250 by
   default, up to every tick), ``diagnostics`` (`ControllerDiagnostics`: K_c, k_st, F_c, pose
   error, target age, fault bits; `diagnostics_rate` Hz and at once whenever holding starts or
-  ends), ``camera/<name>`` (`CameraFrame`, `camera_fps`, cameras staggered) and ``health``.
+  ends), ``camera/<name>`` (`CameraFrame`, `camera_fps`, cameras staggered), ``health`` and,
+  in simulation where a task runs in the scene, ``task`` (`TaskState`: erased fraction and ink,
+  plug insertion, the task's success check; `task_rate` Hz of backend time, 10 by
+  default, and once more at stop; a real robot publishes none).
 
 The loop never waits on Zenoh. A tick is ``read -> newest target -> compute -> write`` (in
 realtime the target is taken after the read, so one that arrives while the loop sleeps or
@@ -76,6 +79,7 @@ from impact_hal.transport.messages import (
     Health,
     RobotObservation,
     Status,
+    TaskState,
 )
 from impact_hal.transport.node import Node
 from impact_hal.transport.watchdog import DEFAULT_TIMEOUT
@@ -125,12 +129,13 @@ class ControllerOptions:
     rt_priority: int = 0  # SCHED_FIFO priority of the loop thread (0: normal scheduling)
     spin: float = SPIN  # s before each realtime deadline spent yielding instead of sleeping (0: sleep)
     progress: float = 5.0  # s of backend time between two progress log lines (0 = none)
+    task_rate: float = 10.0  # Hz of backend time of the task state in simulation (0 = none)
 
     def __post_init__(self) -> None:
         for name in ("state_rate", "diagnostics_rate"):
             if not getattr(self, name) > 0.0:
                 raise ConfigError(f"{name} must be > 0 Hz, got {getattr(self, name)}")
-        for name in ("camera_fps", "lockstep_timeout", "start_timeout", "sim_seconds", "spin", "progress"):
+        for name in ("camera_fps", "lockstep_timeout", "start_timeout", "sim_seconds", "spin", "progress", "task_rate"):
             if not getattr(self, name) >= 0.0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.target_timeout is not None and not self.target_timeout > 0.0:
@@ -261,6 +266,13 @@ class ControllerNode(Node):
                 self.robot.cameras[cam].read()
         self._cam_pubs = {c: self.publisher(keys.camera(robot_name, c), CameraFrame, qos=qos("camera")) for c in cams}
         self._cams = _CameraSchedule(cams, opts.camera_fps, self.robot.now())
+        self._task = _scene_task(self.robot) if self.simulated and opts.task_rate > 0.0 else None
+        self._task_pub = (
+            self.publisher(keys.task(robot_name), TaskState, qos=qos("task")) if self._task is not None else None
+        )
+        self._task_period = 1.0 / opts.task_rate if opts.task_rate > 0.0 else math.inf
+        self._next_task = self.robot.now() if self._task is not None else math.inf  # the first tick publishes
+        self.task_errors = 0
         self.worker = Worker(f"{self.name}-publish")
         # one commander at a time; it lapses after the watchdog's timeout of silence (wall s)
         self.inbox = TargetInbox(timeout)
@@ -371,6 +383,11 @@ class ControllerNode(Node):
         if now + 1e-9 >= self._next_progress:
             self._next_progress += self.options.progress
             self._report_progress(now)
+        if now + 1e-9 >= self._next_task:
+            self._next_task = max(self._next_task + self._task_period, now)
+            task = self._task_state(now)
+            if task is not None and self.worker is not None:
+                self.worker.post(lambda: self._task_pub.put(task()))  # type: ignore[union-attr]
         stop_at = self.options.sim_seconds
         if stop_at and now + 1e-9 >= stop_at:
             self.stop()
@@ -480,6 +497,22 @@ class ControllerNode(Node):
         if self.worker is None or not self.worker.post(lambda: log.info("%s", line)):
             log.info("%s", line)
 
+    def _task_state(self, now: float) -> Callable[[], TaskState] | None:
+        """Read the scene's task state and success check here, on the loop thread (a simulator is
+        read on its own thread); the returned call builds the message (on the worker). None when
+        the check failed: counted and logged, the loop goes on."""
+        name, spec = self._task  # type: ignore[misc]
+        robot = self.robot
+        try:
+            state = robot.task_state()  # type: ignore[union-attr]
+            success = bool(spec.success(robot, robot.scene))  # type: ignore[union-attr]
+        except Exception as exc:
+            self.task_errors += 1
+            if self.task_errors in (1, 10, 100) or self.task_errors % 1000 == 0:
+                log.warning("%s: task state of %s: %s (%d errors)", self.name, name, exc, self.task_errors)
+            return None
+        return lambda: TaskState.from_task_state(now, name, success, state)
+
     def _render(self, names: list[str]) -> None:
         robot = self.robot
         assert robot is not None
@@ -528,6 +561,7 @@ class ControllerNode(Node):
             "tau.max_step_mNm": round(self.tau_max_step * 1e3),
             "lockstep.timeouts": self.lockstep_timeouts,
             "camera.errors": self.camera_errors,
+            "task.errors": self.task_errors,
         }
         if self.worker is not None:
             out |= {"publish.dropped": self.worker.dropped, "publish.failed": self.worker.failed}
@@ -593,6 +627,10 @@ class ControllerNode(Node):
 
     def on_stop(self) -> None:
         if self.robot is not None and self.robot.is_connected:
+            if self._ready and self._task_pub is not None and self.loop.last_state is not None:
+                final = self._task_state(self.loop.last_state.stamp + self.dt)  # the loop has stopped
+                if final is not None:
+                    self._task_pub.put(final())  # the end state, success included, for whoever listens
             text = json.dumps(self.summary())
             path = self.options.summary
             if path is not None:  # first: the print below may find stdout gone (a `| tee` killed by Ctrl-C)
@@ -613,6 +651,16 @@ class ControllerNode(Node):
                 robot.disconnect()
             except Exception:
                 log.exception("%s: disconnecting the robot failed", self.name)
+
+
+def _scene_task(robot: Robot) -> tuple[str, Any] | None:
+    """(name, `TaskSpec`) of the registered task that runs in `robot`'s scene, or None."""
+    from impact_hal.tasks import TASKS
+
+    scene = robot.scene
+    if scene is None:
+        return None
+    return next(((name, spec) for name, spec in TASKS.items() if spec.scene == scene.name), None)
 
 
 def print_summary(text: str) -> None:
@@ -658,6 +706,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--progress", type=float, default=d.progress, help="s of backend time between progress lines (0: none)"
     )
+    p.add_argument(
+        "--task-rate", type=float, default=d.task_rate, help="simulation: task state rate, Hz of backend time (0: none)"
+    )
     return p
 
 
@@ -678,6 +729,7 @@ def _build(args: argparse.Namespace, config: ImpactConfig) -> ControllerNode:
         rt_priority=args.rt_priority,
         spin=args.spin,
         progress=args.progress,
+        task_rate=args.task_rate,
     )
     return ControllerNode(config, options, name=args.name, transport=node_transport(config, args), handle_signals=True)
 

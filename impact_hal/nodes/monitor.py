@@ -2,14 +2,17 @@
 
 ``python -m impact_hal.nodes.monitor [--config FILE] [--spawn] [--save out/demo.rrd] [--serve] [--band LO HI]``
 
-It subscribes to ``state``, ``target``, ``diagnostics``, ``camera/*``, ``health`` and
-``episode``; the callbacks only keep the newest message of each. A `rate` Hz timer (30 by
+It subscribes to ``state``, ``target``, ``diagnostics``, ``camera/*``, ``health``,
+``episode`` and ``task``; the callbacks only keep the newest message of each. A `rate` Hz timer (30 by
 default, wall clock) draws what is new through `impact_hal.monitor.recording.MonitorView`, with
 the monitor's blueprint (docs/monitor.md): the robot from its URDF and the config's scene in 3D,
 TCP and target poses with a trail, the stiffness ellipsoid, ``k_st`` and K_x/K_y/K_z, F_ext as an
 arrow, |F| and F_z against the task's force band, gripper, camera images, and a timeline of the
 controller's fault bits (every `Fault` bit by name, so new bits need no change here), holds and
-every node's health changes. Free bodies follow the hand while the gripper holds them (the
+every node's health changes. In simulation the controller's `TaskState` draws the task progress
+(erased fraction, insertion depth) and the ink's erasure on the board, through the same
+`MonitorView.log_task` as the in-process demo, and its success edges go on the timeline; without
+it (a real robot) the ink is not drawn. Free bodies follow the hand while the gripper holds them (the
 monitor hears the robot, not the simulator). States are drawn at most once per ``1 / rate`` s
 of backend time too, so a lockstep run faster than real time does not flood the recording. It
 runs in its own process: nothing here ever touches the 1 kHz loop.
@@ -28,7 +31,15 @@ from impact_hal.errors import ConfigError
 from impact_hal.nodes.common import node_parser, node_transport, run_node
 from impact_hal.scene import Scene, build_scene
 from impact_hal.transport import keys
-from impact_hal.transport.messages import ControllerDiagnostics, EpisodeEvent, Fault, Health, RobotObservation, Status
+from impact_hal.transport.messages import (
+    ControllerDiagnostics,
+    EpisodeEvent,
+    Fault,
+    Health,
+    RobotObservation,
+    Status,
+    TaskState,
+)
 from impact_hal.transport.node import Node
 from impact_hal.types import CameraFrame, ImpedanceTarget
 
@@ -100,16 +111,19 @@ class MonitorNode(Node):
         self._frames: dict[str, CameraFrame] = {}
         self._health: list[Health] = []
         self._events: list[EpisodeEvent] = []
+        self._task: TaskState | None = None
+        self._drawn_task: TaskState | None = None
         self._drawn_stamp = -float("inf")
         self._last_faults: tuple[int, bool] | None = None
         self._node_status: dict[str, tuple[Status, str]] = {}
-        self.drawn = {"state": 0, "camera": 0, "diagnostics": 0}
+        self.drawn = {"state": 0, "camera": 0, "diagnostics": 0, "task": 0}
         self.subscribe(keys.state(robot), RobotObservation, self._keep("_state"))
         self.subscribe(keys.target(robot), ImpedanceTarget, self._keep("_target"))
         self.subscribe(keys.diagnostics(robot), ControllerDiagnostics, self._keep("_diag"))
         self.subscribe(keys.cameras_all(robot), CameraFrame, self._on_frame)
         self.subscribe(keys.health(robot), Health, self._on_health)
         self.subscribe(keys.episode(robot), EpisodeEvent, self._on_event)
+        self.subscribe(keys.task(robot), TaskState, self._keep("_task"))
 
     def _keep(self, attr: str) -> Any:
         def store(msg: object) -> None:
@@ -145,6 +159,9 @@ class MonitorNode(Node):
         with self._lock:
             health, self._health = self._health, []
             events, self._events = self._events, []
+        task = self._task
+        if task is not None and task is not self._drawn_task:
+            self._draw_task(task)
         for h in health:
             self._draw_health(h)
         for e in events:
@@ -178,6 +195,17 @@ class MonitorNode(Node):
                 self._last_faults = key
             self.drawn["diagnostics"] += 1
         self.drawn["state"] += 1
+
+    def _draw_task(self, task: TaskState) -> None:
+        """Progress and ink (the demo's `log_task`), and the success check's edges on the timeline."""
+        view, last = self.view, self._drawn_task
+        self._drawn_task = task
+        view.set_time(task.stamp)
+        view.log_task(task.as_task_state())
+        if (last is None and task.success) or (last is not None and task.success != last.success):
+            text = f"task {task.task}: " + ("success" if task.success else "no longer a success")
+            view.log_text("task", text, level="INFO" if task.success else "WARN")
+        self.drawn["task"] += 1
 
     def _draw_health(self, h: Health) -> None:
         now = (h.status, h.detail)
@@ -234,7 +262,7 @@ def _build(args: argparse.Namespace, config: ImpactConfig) -> MonitorNode:
         )
     except ValueError as exc:
         raise ConfigError(f"--band: {exc}") from None
-    # no task state on the wire: the ink's erasure is unknown here, so the ink is not drawn
+    # the ink is drawn only once the controller's task state says which is gone (simulation)
     view = MonitorView(
         "impact_hal_monitor", save=args.save, spawn=args.spawn, serve=args.serve, layout=layout, scene=scene, ink=False
     )

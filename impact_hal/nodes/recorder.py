@@ -7,7 +7,18 @@ and ``episode``. An ``EpisodeEvent`` START opens an episode; from its first stat
 is written at every ``1 / fps`` boundary of the state stamps (backend time), sample-and-hold of
 the newest message of each stream at that boundary: the state at (or just before) it, the last
 frame of each camera, the last diagnostics and target. RETAIN saves the episode, DISCARD drops
-it. Every writer call runs on one worker thread (add_frame may wait for the video encoders);
+it.
+
+Clutch pauses are cut as ``impact record`` cuts them (`impact_hal.recording.EpisodeRecorder`):
+PAUSE / RESUME events inside the episode (the teleop node's clutch, docs/wire.md) say when the
+clutch was released and engaged, in backend time. A frame is kept only if the clutch was engaged
+at the stamp of the target it holds (the step that produced its action: ``impact record`` pairs
+each frame's target and ``recording_active`` from one poll the same way); a pause is cut out of
+the time line, so the first frame after it comes ``1 / fps`` after the last one before it, and
+timestamps stay ``frame_index / fps`` apart. An episode starts engaged; without PAUSE events
+(a policy, a scripted operator without a clutch) every frame is kept.
+
+Every writer call runs on one worker thread (add_frame may wait for the video encoders);
 SIGINT / SIGTERM finalize the dataset, dropping only the unfinished episode (committed ones
 always load: the writer is crash-safe).
 """
@@ -15,6 +26,7 @@ always load: the writer is crash-safe).
 from __future__ import annotations
 
 import argparse
+import bisect
 import logging
 import queue
 import sys
@@ -90,7 +102,11 @@ class RecorderNode(Node):
         self._task = task
         self._t0: float | None = None
         self._k = 0  # next boundary: t0 + k / fps
-        self.counts = {"frames": 0, "saved": 0, "discarded": 0, "dropped": 0, "skipped": 0, "failed": 0}
+        self._clutch: list[tuple[float, bool]] = []  # (stamp, engaged) edges of the open episode
+        self._offset = 0.0  # s of backend time cut out of the episode (clutch pauses)
+        self._last_ts: float | None = None  # timestamp of the episode's last kept frame
+        self._paused = False
+        self.counts = {"frames": 0, "saved": 0, "discarded": 0, "dropped": 0, "skipped": 0, "failed": 0, "cut": 0}
         self._worker = threading.Thread(target=self._work, name=f"{name}-writer", daemon=True)
         self._worker.start()
         self.subscribe(keys.state(robot), RobotObservation, self._on_state)
@@ -119,7 +135,11 @@ class RecorderNode(Node):
                 if self._recording:
                     self._post(self._discard)
                 self._recording, self._t0, self._k = True, None, 0
+                self._clutch, self._offset, self._last_ts, self._paused = [], 0.0, None, False
                 self._task = event.task or self.default_task
+            elif event.kind in (EpisodeKind.PAUSE, EpisodeKind.RESUME):
+                if self._recording:
+                    bisect.insort(self._clutch, (event.stamp, event.kind == EpisodeKind.RESUME))
             elif self._recording:
                 self._recording = False
                 self._post(self._save if event.kind == EpisodeKind.RETAIN else self._discard)
@@ -141,11 +161,29 @@ class RecorderNode(Node):
                 self._emit(held, b)
                 self._k += 1
 
+    def _engaged_at(self, stamp: float) -> bool:
+        """The clutch at backend time `stamp`: the last edge at or before it (engaged before any)."""
+        engaged = True
+        for t, e in self._clutch:
+            if t > stamp + EPS:
+                break
+            engaged = e
+        return engaged
+
     def _emit(self, obs: RobotObservation, stamp: float) -> None:
-        """Snapshot the held messages at boundary `stamp` and queue the frame (lock held)."""
+        """Snapshot the held messages at boundary `stamp` and queue the frame, unless the clutch
+        was released when its target was made (lock held)."""
         target, diag = self._target, self._diag
         if target is None or diag is None:  # _on_state waits for both before the first frame
             return
+        if not self._engaged_at(target.stamp):
+            self.counts["cut"] += 1
+            self._paused = self._last_ts is not None
+            return
+        if self._paused and self._last_ts is not None:  # resume right after the last kept frame
+            self._offset = stamp - (self._last_ts + 1.0 / self.fps)
+            self._paused = False
+        stamp -= self._offset
         gripper = obs.gripper or GripperState(0.0, 0.0, 0.0, False, obs.stamp)
         grip = self._grip if self._grip is not None else gripper.width
         try:
@@ -159,6 +197,7 @@ class RecorderNode(Node):
             return
         for cam in self.cams:
             frame[camera_key(cam)] = np.asarray(self._frames[cam].rgb)
+        self._last_ts = stamp
         task = self._task
         self._post(lambda: self._add(frame, task))
 

@@ -18,7 +18,12 @@ period, so with ``--lockstep`` a step on which the operator has no new target (a
 engaged) re-sends its last target at rest, or before the first one the pose the robot was in
 when the node started. Without it such steps send nothing, so the controller's watchdog still
 sees a device that stopped producing samples. Episode events (`EpisodeEvent` START / RETAIN /
-DISCARD on ``episode``) come from the operator; when it finishes, the node exits 0.
+DISCARD on ``episode``) come from the operator; when it finishes, the node exits 0. Inside an
+episode the clutch goes on the wire too: PAUSE when a clutch operator's clutch is released
+(`ClutchMapper.recording_active` falls), RESUME when it engages again, stamped like the step's
+target and sent before it, so a recorder keeps frames only while engaged, as ``impact record``
+does (an operator without a clutch records the whole episode and sends neither). In simulation
+the node logs the task's success edges from the controller's ``task`` (`TaskState`).
 
 Episode numbering continues across restarts: ``--episode N`` sets the first episode's index;
 without it the index is a dataset's count, ``--dataset DIR`` (``total_episodes`` in its LeRobot
@@ -70,6 +75,7 @@ from impact_hal.transport.messages import (
     Health,
     RobotObservation,
     Status,
+    TaskState,
 )
 from impact_hal.transport.node import Node
 from impact_hal.types import ImpedanceTarget, Pose, Twist
@@ -152,6 +158,9 @@ class TeleopNode(Node):
         self._hold_pose: Pose | None = None  # the TCP when the node started (every_step, before a target)
         self._last_target: ImpedanceTarget | None = None
         self._open = False
+        self._recording = False  # the clutch as last announced inside the open episode
+        self.pauses = 0
+        self.task_success: bool | None = None  # the task's success check, from the controller's TaskState
         self.holds = HoldWatch()
         self.reanchors = 0
         self._reanchor_at = float("inf")  # backend time of the next re-anchor while still holding
@@ -166,6 +175,7 @@ class TeleopNode(Node):
             self._tui = TeleopTUI(device.bindings())
         self.subscribe(keys.state(robot), RobotObservation, self._on_state)
         self.subscribe(keys.diagnostics(robot), ControllerDiagnostics, self._on_diagnostics)
+        self.subscribe(keys.task(robot), TaskState, self._on_task)
         if self._tracker is not None or self._episode_pending:
             self.subscribe(keys.health(robot), Health, self._on_health)
         self._target_pub = self.publisher(keys.target(robot), ImpedanceTarget)
@@ -211,6 +221,17 @@ class TeleopNode(Node):
             )
         else:
             log.info("%s: episode numbering continues from the recorder's count: %d", self.name, count)
+
+    def _on_task(self, task: TaskState) -> None:
+        """Log the task's success edges (simulation: the controller's task state), for the operator."""
+        if task.success == self.task_success or (self.task_success is None and not task.success):
+            self.task_success = task.success
+            return
+        self.task_success = task.success
+        progress = "" if task.erased_fraction is None else f", {100.0 * task.erased_fraction:.0f}% of the ink erased"
+        progress += "" if task.insertion_depth is None else f", plug {1e3 * task.insertion_depth:.1f} mm deep"
+        verdict = "success" if task.success else "no longer a success"
+        log.info("%s: task %s: %s at t=%.3f s%s", self.name, task.task, verdict, task.stamp, progress)
 
     def _on_diagnostics(self, diag: ControllerDiagnostics) -> None:
         self.holds.on_diagnostics(diag)
@@ -271,6 +292,8 @@ class TeleopNode(Node):
         self._on_hold(obs)
         out = self.operator.step(obs)
         self.steps += 1
+        if self._open and out.event is None:
+            self._announce_clutch(obs.stamp)
         if self._tracker is not None:
             self._tracker.on_observation(obs)
             self._tracker.on_target(out.target)
@@ -343,6 +366,21 @@ class TeleopNode(Node):
         assert self._hold_pose is not None
         return ImpedanceTarget(self._hold_pose, 0.0)
 
+    def _announce_clutch(self, stamp: float) -> None:
+        """PAUSE / RESUME on a clutch edge inside the open episode (module docstring)."""
+        operator = self.operator
+        if not isinstance(operator, ClutchOperator):
+            return
+        engaged = operator.mapper.recording_active
+        if engaged == self._recording:
+            return
+        self._recording = engaged
+        kind = EpisodeKind.RESUME if engaged else EpisodeKind.PAUSE
+        self.pauses += 0 if engaged else 1
+        self._episode_pub.put(EpisodeEvent(kind, self.episode, stamp, operator.task))
+        state = "engaged" if engaged else "released"
+        log.info("%s: episode %d %s (clutch %s) at t=%.3f s", self.name, self.episode, kind.name, state, stamp)
+
     def _publish_event(self, kind: EpisodeKind, stamp: float) -> None:
         if kind == EpisodeKind.START and self._open:
             return
@@ -351,7 +389,7 @@ class TeleopNode(Node):
         if self._tracker is not None:
             self._tracker.on_episode(kind, self.episode, stamp)
         if kind == EpisodeKind.START:
-            self._open = True
+            self._open = self._recording = True  # an episode starts as the clutch engages
         else:
             self._open = False
             self.episode += 1
@@ -370,6 +408,7 @@ class TeleopNode(Node):
         out = super().counters()
         out |= {"operator.steps": self.steps, "operator.targets": self.targets, "episode.index": self.episode}
         out |= {"controller.holds": self.holds.holds, "operator.reanchors": self.reanchors}
+        out |= {"episode.pauses": self.pauses}
         return {k: v for k, v in out.items() if v}
 
     def on_stop(self) -> None:

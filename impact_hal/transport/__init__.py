@@ -21,6 +21,7 @@ from impact_hal.transport.messages import (
     Health,
     RobotObservation,
     Status,
+    TaskState,
 )
 from impact_hal.transport.watchdog import Watchdog
 
@@ -38,6 +39,7 @@ __all__ = [
     "Node",
     "RobotObservation",
     "Status",
+    "TaskState",
     "TransportConfig",
     "TransportError",
     "TypeId",

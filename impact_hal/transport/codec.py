@@ -32,6 +32,7 @@ from impact_hal.transport.messages import (
     Fault,
     Health,
     RobotObservation,
+    TaskState,
 )
 from impact_hal.types import (
     QUAT_NORM_TOL,
@@ -85,6 +86,7 @@ Message = (
     | Health
     | EpisodeEvent
     | CommandClaim
+    | TaskState
 )
 T = TypeVar("T")
 
@@ -106,6 +108,7 @@ class TypeId(IntEnum):
     HEALTH = 12
     EPISODE_EVENT = 13
     COMMAND_CLAIM = 14
+    TASK_STATE = 15
 
 
 # Flag bits (header bytes 6-7), per type.
@@ -114,6 +117,7 @@ TELEOP_CLUTCH, TELEOP_RETAIN, TELEOP_DISCARD = 1 << 0, 1 << 1, 1 << 2
 TARGET_GRIPPER, TARGET_K_ST, TARGET_STIFFNESS = 1 << 0, 1 << 1, 1 << 2
 OBS_GRIPPER, OBS_OBJECT_DETECTED = 1 << 0, 1 << 1
 DIAG_HOLDING = 1 << 0
+TASK_SUCCESS, TASK_INK, TASK_PLUG, TASK_INSERTED = 1 << 0, 1 << 1, 1 << 2, 1 << 3
 CAMERA_RGB8 = 0
 
 
@@ -196,6 +200,7 @@ _HEALTH = struct.Struct("<BBHHH")
 _EPISODE = struct.Struct("<BBHI")
 _CLAIM = struct.Struct("<BBHI")  # kind, node name length, reserved u16, reserved u32
 _U8 = struct.Struct("<B")
+_TASK = struct.Struct("<HBBIdd")  # ink cells, task name length, reserved u8, reserved u32, erased, depth
 
 
 def _utf8(s: str) -> bytes:
@@ -309,6 +314,20 @@ def _enc_episode(m: EpisodeEvent) -> Encoded:
 def _enc_claim(m: CommandClaim) -> Encoded:
     node = _utf8(m.node)
     return 0, m.stamp, _CLAIM.pack(int(m.kind), len(node), 0, 0) + node
+
+
+def _enc_task(m: TaskState) -> Encoded:
+    task = _utf8(m.task)
+    flags = (TASK_SUCCESS if m.success else 0) | (TASK_INSERTED if m.inserted else 0)
+    erased = depth = 0.0
+    if m.erased_fraction is not None:
+        flags |= TASK_INK
+        erased = m.erased_fraction
+    if m.insertion_depth is not None:
+        flags |= TASK_PLUG
+        depth = m.insertion_depth
+    mask = np.packbits(np.array(m.ink_erased, dtype=bool), bitorder="little").tobytes() if m.ink_erased else b""
+    return flags, m.stamp, _TASK.pack(len(m.ink_erased), len(task), 0, 0, erased, depth) + task + mask
 
 
 # --------------------------------------------------------------------------- building messages from floats
@@ -682,6 +701,33 @@ def _dec_claim(r: _Reader, flags: int, stamp: float) -> CommandClaim:
     return CommandClaim(kind, stamp, node)
 
 
+def _dec_task(r: _Reader, flags: int, stamp: float) -> TaskState:
+    if flags & TASK_INSERTED and not flags & TASK_PLUG:
+        raise DecodeError("flags", "TaskState: inserted flag without the plug flag")
+    cells, task_len, reserved8, reserved32, erased, depth = r.unpack(_TASK, "TaskState header")
+    if reserved8 != 0 or reserved32 != 0:
+        raise DecodeError("invalid", "TaskState: reserved fields must be 0")
+    if (cells and not flags & TASK_INK) or (erased != 0.0 and not flags & TASK_INK):
+        raise DecodeError("invalid", "TaskState: ink cells or an erased fraction without the ink flag")
+    if depth != 0.0 and not flags & TASK_PLUG:
+        raise DecodeError("invalid", "TaskState: an insertion depth without the plug flag")
+    task = r.text(task_len, "TaskState task")
+    packed = r.u8s((cells + 7) // 8, "TaskState ink mask")
+    r.finish("TaskState")
+    bits = np.unpackbits(packed, bitorder="little")
+    if bits[cells:].any():
+        raise DecodeError("invalid", "TaskState: padding bits of the ink mask must be 0")
+    return TaskState(
+        stamp,
+        task,
+        bool(flags & TASK_SUCCESS),
+        float(erased) if flags & TASK_INK else None,
+        tuple(bits[:cells].astype(bool).tolist()),
+        float(depth) if flags & TASK_PLUG else None,
+        bool(flags & TASK_INSERTED),
+    )
+
+
 # --------------------------------------------------------------------------- registry
 
 _Enc = Callable[[Any], Encoded]
@@ -702,6 +748,7 @@ _BY_TYPE: dict[type, tuple[TypeId, _Enc]] = {
     Health: (TypeId.HEALTH, _enc_health),
     EpisodeEvent: (TypeId.EPISODE_EVENT, _enc_episode),
     CommandClaim: (TypeId.COMMAND_CLAIM, _enc_claim),
+    TaskState: (TypeId.TASK_STATE, _enc_task),
 }
 
 # type id -> (class, decoder, allowed flag bits)
@@ -720,6 +767,7 @@ _BY_ID: dict[int, tuple[type, _Dec, int]] = {
     TypeId.HEALTH: (Health, _dec_health, 0),
     TypeId.EPISODE_EVENT: (EpisodeEvent, _dec_episode, 0),
     TypeId.COMMAND_CLAIM: (CommandClaim, _dec_claim, 0),
+    TypeId.TASK_STATE: (TaskState, _dec_task, TASK_SUCCESS | TASK_INK | TASK_PLUG | TASK_INSERTED),
 }
 
 MESSAGE_TYPES: tuple[type, ...] = tuple(_BY_TYPE)

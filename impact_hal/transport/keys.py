@@ -29,6 +29,7 @@ __all__ = [
     "robot_all",
     "state",
     "target",
+    "task",
     "teleop",
     "validate_name",
 ]
@@ -93,6 +94,11 @@ def diagnostics(robot: str) -> str:
     return _key(robot, "diagnostics")
 
 
+def task(robot: str) -> str:
+    """`TaskState`: the simulated scene's task progress and success (10 Hz of backend time)."""
+    return _key(robot, "task")
+
+
 def teleop(robot: str) -> str:
     """`TeleopSample` stream of a VR / SpaceMouse device, before clutch mapping."""
     return _key(robot, "teleop")
@@ -154,6 +160,7 @@ CHANNELS: dict[str, Channel] = {
     "health": Channel("health", "Health", QoS("drop", "data_low")),
     "diagnostics": Channel("diagnostics", "ControllerDiagnostics", QoS("drop", "data")),
     "teleop": Channel("teleop", "TeleopSample", QoS("drop", "interactive_high", express=True)),
+    "task": Channel("task", "TaskState", QoS("drop", "data_low")),
 }
 
 

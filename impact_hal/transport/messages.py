@@ -29,12 +29,14 @@ __all__ = [
     "Health",
     "RobotObservation",
     "Status",
+    "TaskState",
 ]
 
 MAX_TEXT_BYTES = 255  # every string on the wire has a u8 or u16 length; names and counter names use u8
 MAX_DETAIL_BYTES = 4096
 MAX_COUNTERS = 1024
 U64_MAX = 2**64 - 1
+MAX_INK_CELLS = 65535  # TaskState's cell count is a u16 on the wire
 
 
 def _number(owner: object, name: str, value: Any, *, allow_inf: bool = False, low: float | None = None) -> float:
@@ -231,14 +233,17 @@ class Health:
 class EpisodeKind(IntEnum):
     """What an episode event announces."""
 
-    START = 1  # a new episode (demonstration or rollout) begins
+    START = 1  # a new episode (demonstration or rollout) begins, recording (the clutch engaged)
     RETAIN = 2  # the episode ended and is kept (saved)
     DISCARD = 3  # the episode ended and is dropped
+    PAUSE = 4  # the clutch was released inside the episode: frames from here on are not recorded
+    RESUME = 5  # the clutch engaged again inside the episode: recording goes on
 
 
 @dataclass(frozen=True, slots=True)
 class EpisodeEvent:
-    """Start / retain / discard of episode number `episode` of `task` (a LeRobot task string)."""
+    """Start / retain / discard of episode number `episode` of `task` (a LeRobot task string),
+    and the clutch inside it (PAUSE / RESUME: a recorder keeps frames only while engaged)."""
 
     kind: EpisodeKind
     episode: int
@@ -285,3 +290,75 @@ class CommandClaim:
             validate_name(self.node, "CommandClaim.node")
         else:
             _text(self, "node", self.node, 0)
+
+
+@dataclass(frozen=True, slots=True)
+class TaskState:
+    """The simulated scene's task progress on ``impact/<robot>/task`` (docs/wire.md): what the
+    in-process tools read from `Robot.task_state()`, for a remote operator, recorder or monitor.
+
+    `task` names the task (``wipe``, ``plug``); `success` is its success check now.
+    `erased_fraction` (0-1) and `ink_erased` (one flag per ink cell, the scene's mark order)
+    exist only where the scene has ink, `insertion_depth` (m) and `inserted` only where it has
+    a plug: None / ``()`` / False where absent (never NaN; flag bits on the wire). A real robot
+    publishes none."""
+
+    stamp: float
+    task: str
+    success: bool = False
+    erased_fraction: float | None = None
+    ink_erased: tuple[bool, ...] = ()
+    insertion_depth: float | None = None
+    inserted: bool = False
+
+    def __post_init__(self) -> None:
+        _number(self, "stamp", self.stamp)
+        _text(self, "task", self.task, MAX_TEXT_BYTES)
+        _flag(self, "success")
+        _flag(self, "inserted")
+        if self.erased_fraction is not None:
+            v = _number(self, "erased_fraction", self.erased_fraction, low=0.0)
+            if v > 1.0:
+                raise ValidationError(f"TaskState.erased_fraction: must be <= 1, got {v}")
+        try:
+            ink = tuple(self.ink_erased)
+        except TypeError:
+            raise ValidationError("TaskState.ink_erased: expected a sequence of bools") from None
+        if not all(isinstance(e, (bool, np.bool_)) for e in ink):
+            raise ValidationError("TaskState.ink_erased: expected a sequence of bools")
+        if ink and self.erased_fraction is None:
+            raise ValidationError("TaskState.ink_erased: ink cells without an erased_fraction")
+        if len(ink) > MAX_INK_CELLS:
+            raise ValidationError(f"TaskState.ink_erased: at most {MAX_INK_CELLS} cells, got {len(ink)}")
+        object.__setattr__(self, "ink_erased", tuple(bool(e) for e in ink))
+        if self.insertion_depth is not None:
+            _number(self, "insertion_depth", self.insertion_depth, low=0.0)
+        elif self.inserted:
+            raise ValidationError("TaskState.inserted: set without an insertion_depth (no plug)")
+
+    @classmethod
+    def from_task_state(cls, stamp: float, task: str, success: bool, state: Mapping[str, Any]) -> TaskState:
+        """From a backend's `task_state()` mapping (``erased_fraction``, ``ink_erased``,
+        ``plug_inserted``, ``insertion_depth``; other keys ignored)."""
+        erased = state.get("erased_fraction")
+        has_plug = "insertion_depth" in state or "plug_inserted" in state
+        return cls(
+            stamp,
+            task,
+            bool(success),
+            None if erased is None else float(erased),
+            tuple(bool(e) for e in state.get("ink_erased", ())),
+            float(state.get("insertion_depth", 0.0)) if has_plug else None,
+            bool(state.get("plug_inserted", False)),
+        )
+
+    def as_task_state(self) -> dict[str, Any]:
+        """The `Robot.task_state()` keys this message carries (what `MonitorView.log_task` draws)."""
+        out: dict[str, Any] = {"task": self.task, "success": self.success}
+        if self.erased_fraction is not None:
+            out["erased_fraction"] = self.erased_fraction
+            out["ink_erased"] = self.ink_erased
+        if self.insertion_depth is not None:
+            out["insertion_depth"] = self.insertion_depth
+            out["plug_inserted"] = self.inserted
+        return out
