@@ -137,6 +137,7 @@ def cmd_record(args: argparse.Namespace) -> int:
                 max_seconds=args.max_seconds,
                 resume=args.resume,
                 telemetry=not args.no_telemetry,
+                render_workers=args.render_workers,
             )
     except RecordInterruptedError as exc:
         print(f"impact: {exc}", file=sys.stderr)
@@ -224,6 +225,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     p.add_argument("--max-seconds", type=float, default=None, help="sim seconds per episode (default: the task's)")
+    p.add_argument(
+        "--render-workers",
+        type=int,
+        default=1,
+        help="processes that draw the cameras while the physics steps on (0: draw in this process)",
+    )
     p.set_defaults(func=cmd_record)
     return parser
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from impact_hal.backends.render import frame_source
 from impact_hal.config import create_robot, load_config
 from impact_hal.control import ControlLoop, build_controller
 from impact_hal.errors import ConfigError
@@ -140,8 +141,11 @@ class PlanFollower:
         return self.current
 
 
-def run_demo(robot: Robot, config_path: Path, seconds: float | None, out: Path) -> dict[str, float | str]:
-    """Run the scripted wipe on a connected robot and log it to `out`; returns a summary."""
+def run_demo(
+    robot: Robot, config_path: Path, seconds: float | None, out: Path, render_workers: int = 1
+) -> dict[str, float | str]:
+    """Run the scripted wipe on a connected robot and log it to `out`; returns a summary. The
+    cameras are drawn in `render_workers` processes where the backend allows (0: here)."""
     from impact_hal.monitor.blueprint import Layout, stiffness_range_for
     from impact_hal.monitor.recording import MonitorView
 
@@ -185,19 +189,31 @@ def run_demo(robot: Robot, config_path: Path, seconds: float | None, out: Path) 
         stats["k_st_max"] = max(stats["k_st_max"], diag.k_st)  # type: ignore[attr-defined]
         stats["peak_force"] = max(stats["peak_force"], float(np.linalg.norm(wrench.force)))  # type: ignore[attr-defined]
 
-    def cameras(tick: int, state: ArmState, applied: np.ndarray) -> None:
-        if tick % cam_every == 0:
-            for cam in robot.cameras.values():
-                frame = cam.read()
+    source = frame_source(robot, cfg, tuple(robot.cameras), render_workers)
+    drawing: list[int] = []  # the frame set still being drawn while the physics steps on
+
+    def show_drawn() -> None:
+        for ticket in drawing:
+            for frame in source.collect(ticket).values():
                 view.set_time(frame.stamp)
                 view.log_camera(frame)
+        drawing.clear()
+
+    def cameras(tick: int, state: ArmState, applied: np.ndarray) -> None:
+        if tick % cam_every == 0:
+            show_drawn()
+            drawing.append(source.submit(robot))
 
     loop = ControlLoop(
         robot, controller, target_provider=follower, publish=publish, publish_every=log_every, on_tick=[cameras]
     )
     duration = follower.duration + 0.5 if seconds is None else seconds
     wall = time.perf_counter()
-    ticks = loop.run(duration=duration)
+    try:
+        ticks = loop.run(duration=duration)
+        show_drawn()
+    finally:
+        source.close()
     wall = time.perf_counter() - wall
     view.close()
     size_before, size_after = view.compaction or (0, 0)

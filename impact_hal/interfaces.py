@@ -26,6 +26,7 @@ from impact_hal.types import (
     GripperState,
     Pose,
     RobotSpec,
+    SceneSnapshot,
     TeleopSample,
     Wrench,
 )
@@ -326,6 +327,24 @@ class Robot(Device):
         (scripted operators use it). Simulated robots only; unknown names raise KeyError."""
         self._require_connected("object_pose")
         return self._object_pose(name)
+
+    def scene_snapshot(self) -> SceneSnapshot:
+        """The state a renderer needs to draw the scene now (simulated robots only): what the
+        controller hands to camera processes and render workers."""
+        self._require_connected("scene_snapshot")
+        return self._scene_snapshot()
+
+    def show_snapshot(self, snapshot: SceneSnapshot) -> None:
+        """Pose the scene as `snapshot` says, for rendering only (no physics is stepped; the
+        next `arm.write` would continue from this pose). Simulated robots only."""
+        self._require_connected("show_snapshot")
+        self._show_snapshot(snapshot)
+
+    def _scene_snapshot(self) -> SceneSnapshot:
+        raise self._unsupported("scene_snapshot", "only simulated robots have a scene to render from a snapshot")
+
+    def _show_snapshot(self, snapshot: SceneSnapshot) -> None:
+        raise self._unsupported("show_snapshot", "only simulated robots have a scene to render from a snapshot")
 
     def _reset(self, seed: int | None) -> None:
         raise self._unsupported("reset", "only simulated robots can be reset")

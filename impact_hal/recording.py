@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from impact_hal.backends.render import frame_source
 from impact_hal.config import ImpactConfig, create_robot
 from impact_hal.dataset import LeRobotDatasetReader, LeRobotWriter, imp_act_features
 from impact_hal.dataset.features import ACTION, STATE, action_vector, camera_key, state_vector
@@ -165,6 +166,19 @@ class EpisodeRecorder:
         self._gripper_cmd = None
 
 
+@dataclass(frozen=True)
+class _Frame:
+    """One dataset frame whose camera images are asked for (`ticket`) but not yet taken."""
+
+    arm: ArmState
+    gripper: GripperState
+    wrench: Wrench
+    target: ImpedanceTarget | None
+    k_st: float
+    active: bool
+    ticket: int | None
+
+
 @dataclass
 class _Pending:
     """A poll whose frame is completed once the controller ran in that tick."""
@@ -214,6 +228,7 @@ def record(
     writer_options: Mapping[str, Any] | None = None,
     registry: Mapping[str, Any] | None = None,
     telemetry: bool = True,
+    render_workers: int = 1,
 ) -> RecordSummary:
     """Record `episodes` scripted demonstrations of `task` (seeds ``seed0, seed0 + 1, ...``) to a
     LeRobot dataset at `out`; an episode is kept when the operator retains it and it succeeded.
@@ -225,6 +240,11 @@ def record(
     `resume` appends to an existing dataset at `out` (else one there is refused, `check_out`);
     `registry` replaces the task registry (tests). Bad arguments raise `ConfigError` before
     anything is written; Ctrl-C raises `RecordInterruptedError` once the committed episodes are safe.
+
+    `render_workers` > 0 draws the cameras in that many worker processes from snapshots of the
+    simulation (`impact_hal.backends.render`), one frame in flight while the physics steps on;
+    the frames are the same pixels as drawn in-process. 0, or a backend without snapshots,
+    reads the cameras in this process.
     """
     from impact_hal.eval.telemetry import TelemetryRecorder, scene_metadata, telemetry_path
     from impact_hal.tasks import TASKS, get_task, run_episode
@@ -235,6 +255,8 @@ def record(
         raise ConfigError(f"--episodes: record at least 1 episode, got {episodes!r}")
     if max_seconds is not None and not max_seconds > 0.0:
         raise ConfigError(f"--max-seconds: sim seconds per episode must be > 0, got {max_seconds!r}")
+    if isinstance(render_workers, bool) or not isinstance(render_workers, int) or render_workers < 0:
+        raise ConfigError(f"--render-workers: 0 (render in this process) or more, got {render_workers!r}")
     if operator != "scripted":
         raise ConfigError(f"operator: only 'scripted' records in-process, got {operator!r}")
     if controller_law not in CONTROLLER_LAWS:
@@ -259,9 +281,22 @@ def record(
     except BaseException:
         robot.disconnect()
         raise
+    try:
+        source = frame_source(robot, config, cams, render_workers)
+    except BaseException:
+        robot.disconnect()
+        raise
     rec = EpisodeRecorder(writer, task, cams)
     tel = TelemetryRecorder(robot.task_state) if telemetry else None
     pending: list[_Pending] = []
+    drawing: list[_Frame] = []  # the frame whose images are still being drawn (at most one)
+
+    def flush() -> None:
+        """Complete the frames in flight with their images, in order."""
+        for f in drawing:
+            images = source.collect(f.ticket) if f.ticket is not None else {}
+            rec.add(f.arm, f.gripper, f.wrench, images, f.target, f.k_st, active=f.active)
+        drawing.clear()
     bar = _progress(episodes, f"record {task}/{controller_law}", progress)
     shown = _EpisodeProgress(bar, episode_s)
 
@@ -277,9 +312,11 @@ def record(
         p = pending.pop()
         pending.clear()
         gripper = robot.gripper.read() if robot.gripper is not None else GripperState(0.0, 0.0, 0.0, False, state.stamp)
-        images = {c: robot.cameras[c].read() for c in cams} if p.active and p.target is not None else {}
-        rec.add(state, gripper, f_ext or Wrench(stamp=state.stamp), images, p.target, ctrl.k_st, active=p.active)
-        shown.tick(state.stamp, rec.frames)
+        flush()  # the previous frame's images were drawn while the physics ran to this one
+        ticket = source.submit(robot) if p.active and p.target is not None else None
+        wrench = f_ext or Wrench(stamp=state.stamp)
+        drawing.append(_Frame(state, gripper, wrench, p.target, float(ctrl.k_st), p.active, ticket))
+        shown.tick(state.stamp, rec.frames + len(drawing))
 
     results: list[dict[str, Any]] = []
     committed: list[int] = []
@@ -307,6 +344,7 @@ def record(
                     on_tick=on_tick,
                 )
                 pending.clear()
+                flush()
                 sim += res.duration
                 successes += int(res.success)
                 keep = res.outcome == "retain" and res.success and rec.frames > 0
@@ -343,6 +381,7 @@ def record(
         raise
     finally:
         bar.close()
+        source.close()
         robot.disconnect()
     wall = time.perf_counter() - wall0
     return RecordSummary(

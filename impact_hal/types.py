@@ -27,6 +27,7 @@ __all__ = [
     "ImpedanceTarget",
     "Pose",
     "RobotSpec",
+    "SceneSnapshot",
     "TeleopSample",
     "Twist",
     "Wrench",
@@ -425,6 +426,39 @@ class ImpedanceTarget:
                 raise ValidationError("ImpedanceTarget.stiffness: must be symmetric")
             if float(np.linalg.eigvalsh(k).min()) < -1e-9 * max(1.0, float(np.abs(k).max())):
                 raise ValidationError("ImpedanceTarget.stiffness: must be positive semi-definite")
+
+
+@dataclass(frozen=True, slots=True)
+class SceneSnapshot:
+    """What a renderer needs to draw a simulated scene at one instant, engine-neutral: the
+    backend time, the task variation (`seed`), the arm and finger joints (`joints`, arm then
+    fingers, rad and m), the pose of each free scene body (`bodies`, rows of x y z qx qy qz qw in
+    the order of the scene's free bodies) and which wipe-mark cells are erased (`erased`).
+
+    The controller publishes it at the camera rate so that camera processes render the same
+    instant the physics reached; in-process tools hand it to render workers."""
+
+    stamp: float
+    seed: int
+    joints: np.ndarray
+    bodies: np.ndarray
+    erased: np.ndarray
+
+    def __post_init__(self) -> None:
+        _finite(self, "stamp", self.stamp)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
+            raise ValidationError(f"SceneSnapshot.seed: expected an int, got {self.seed!r}")
+        object.__setattr__(self, "seed", int(self.seed))
+        joints = _array(self, "joints", self.joints, None)
+        if joints.ndim != 1 or joints.size == 0:
+            raise ValidationError(f"SceneSnapshot.joints: expected a non-empty vector, got shape {joints.shape}")
+        bodies = np.asarray(self.bodies, dtype=np.float64)
+        _array(self, "bodies", bodies.reshape(-1, 7) if bodies.size == 0 else bodies, None)
+        if self.bodies.ndim != 2 or self.bodies.shape[1] != 7:
+            raise ValidationError(f"SceneSnapshot.bodies: expected shape (n, 7), got {self.bodies.shape}")
+        _array(self, "erased", self.erased, None, np.bool_)
+        if self.erased.ndim != 1:
+            raise ValidationError(f"SceneSnapshot.erased: expected a vector, got shape {self.erased.shape}")
 
 
 @dataclass(frozen=True, slots=True)

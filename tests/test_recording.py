@@ -171,3 +171,45 @@ def test_cli_record_parses() -> None:
         ["record", "--config", str(WIPE), "--task", "wipe", "--controller", "high", "--episodes", "2", "--out", "x"]
     )
     assert (args.controller, args.episodes, args.operator, args.task) == ("high", 2, "scripted", "wipe")
+
+
+def test_render_workers_record_the_same_frames_as_in_process(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Drawing the cameras in worker processes (one frame in flight while the physics steps on)
+    changes nothing in the dataset: every frame's state, action, time and pixels are the same."""
+    from impact_hal.dataset import LeRobotWriter
+
+    seen: dict[int, list[tuple[Any, ...]]] = {0: [], 1: []}
+    add_frame = LeRobotWriter.add_frame
+    run = {"workers": 0}
+
+    def spy(self: LeRobotWriter, frame: dict[str, Any], *a: Any, **k: Any) -> Any:
+        seen[run["workers"]].append(
+            (
+                float(frame["timestamp"]),
+                frame[STATE].tobytes(),
+                frame[ACTION].tobytes(),
+                *(np.asarray(frame[camera_key(c)]).tobytes() for c in ("wrist", "back")),
+            )
+        )
+        return add_frame(self, frame, *a, **k)
+
+    monkeypatch.setattr(LeRobotWriter, "add_frame", spy)
+    for workers in (0, 1):
+        run["workers"] = workers
+        summary = record(
+            _config(),
+            "wipe",
+            "adaptive",
+            1,
+            out=tmp_path / f"w{workers}",
+            max_seconds=3.0,
+            progress=False,
+            telemetry=False,
+            render_workers=workers,
+            registry=_registry(["retain"]),
+        )
+        assert summary.kept == 1
+    assert len(seen[0]) >= 10
+    assert seen[0] == seen[1]
+    with pytest.raises(ConfigError, match="--render-workers"):
+        record(_config(), "wipe", "low", 1, out=tmp_path / "x", render_workers=-1, progress=False)

@@ -17,12 +17,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from impact_hal.backends.contact_models import SocketContacts
-from impact_hal.errors import ConfigError, DeviceError
+from impact_hal.errors import ConfigError, DeviceError, ValidationError
 from impact_hal.geometry import look_at, transform
 from impact_hal.interfaces import Arm, Camera, ForceTorqueSensor, Gripper, Robot
 from impact_hal.model import panda_spec
 from impact_hal.scene import Geom, PlugTask, Scene, WipeTracker, build_scene
-from impact_hal.types import CameraSpec, GripperCommand, GripperSpec, GripperState, Pose, RobotSpec
+from impact_hal.types import CameraSpec, GripperCommand, GripperSpec, GripperState, Pose, RobotSpec, SceneSnapshot
 
 __all__ = [
     "CAMERA_MOUNTS",
@@ -225,6 +225,10 @@ class EngineSim(Protocol):
 
     def apply_gripper_command(self, cmd: GripperCommand) -> None: ...
 
+    def snapshot(self) -> SceneSnapshot: ...
+
+    def show(self, snapshot: SceneSnapshot) -> None: ...
+
 
 class SimArm(Arm):
     """The simulated Panda arm's engine-neutral part: `write` steps the simulation one control
@@ -322,6 +326,15 @@ class SimState(abc.ABC):
         self.gripper = FingerServo()
         self.tracker: WipeTracker | None = None
 
+    @property
+    @abc.abstractmethod
+    def time(self) -> float:
+        """Simulated time (s) since the last reset."""
+
+    @abc.abstractmethod
+    def reset(self, seed: int | None) -> None:
+        """Arm at home, scene at its start (the variation of `seed`, or the current one), time 0."""
+
     @abc.abstractmethod
     def eraser_board_force(self) -> float:
         """Normal force (N) between the eraser and the board in the last step; 0 outside wipe."""
@@ -329,6 +342,55 @@ class SimState(abc.ABC):
     @abc.abstractmethod
     def body_frame(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(position, 3x3 rotation) of scene body `name` in the world (= base) frame."""
+
+    @abc.abstractmethod
+    def joint_positions(self) -> np.ndarray:
+        """The arm's 7 joint positions, then the 2 fingers' (a fresh array)."""
+
+    @abc.abstractmethod
+    def pose_for_render(self, joints: np.ndarray, bodies: dict[str, Pose]) -> None:
+        """Teleport the arm and fingers to `joints` and each named free body to its pose, and
+        update what rendering reads (no physics step, velocities untouched)."""
+
+    @property
+    def free_bodies(self) -> tuple[str, ...]:
+        """The scene's free (movable) bodies, in the order a `SceneSnapshot` lists them."""
+        return tuple(b.name for b in self.scene.bodies if not b.fixed)
+
+    def snapshot(self) -> SceneSnapshot:
+        """The state a renderer needs to draw this instant (see `SceneSnapshot`)."""
+        rows = np.zeros((len(self.free_bodies), 7))
+        for row, name in zip(rows, self.free_bodies, strict=True):
+            position, rotation = self.body_frame(name)
+            pose = Pose.from_rotation(np.array(position), np.array(rotation))
+            row[:3], row[3:] = pose.position, pose.quaternion
+        erased = self.tracker.erased.copy() if self.tracker is not None else np.zeros(0, dtype=bool)
+        return SceneSnapshot(self.time, self.seed, self.joint_positions(), rows, erased)  # type: ignore[attr-defined]
+
+    def show(self, snapshot: SceneSnapshot) -> None:
+        """Pose this simulation as `snapshot` says, for rendering. Another seed rebuilds the task
+        variation first; so does a snapshot that un-erases mark cells (a new episode), because
+        an engine may have removed erased marks from its world. A snapshot taken from another
+        scene (joint, body or mark counts differ) raises ValidationError."""
+        if snapshot.seed != self.seed or (
+            self.tracker is not None
+            and self.tracker.erased.shape == snapshot.erased.shape
+            and bool(np.any(self.tracker.erased & ~snapshot.erased))
+        ):
+            self.reset(snapshot.seed)
+        names = self.free_bodies
+        cells = len(self.tracker.erased) if self.tracker is not None else 0
+        joints = len(self.joint_positions())
+        if (len(snapshot.joints), len(snapshot.bodies), len(snapshot.erased)) != (joints, len(names), cells):
+            raise ValidationError(
+                f"scene snapshot does not fit scene {self.scene_name!r} (seed {self.seed}): it has "
+                f"{len(snapshot.joints)} joints, {len(snapshot.bodies)} free bodies and {len(snapshot.erased)} mark "
+                f"cells; this scene has {joints}, {len(names)} and {cells}"
+            )
+        poses = {n: Pose(row[:3], row[3:]) for n, row in zip(names, snapshot.bodies, strict=True)}
+        self.pose_for_render(snapshot.joints, poses)
+        if self.tracker is not None:
+            self.tracker.erased[:] = snapshot.erased
 
     def socket_contacts(self, dt: float, explicit_friction: bool = True) -> SocketContacts | None:
         """The socket's spring-leaf law for this scene's plug task, stepped every `dt` s (None
@@ -435,3 +497,9 @@ class SimRobot(Robot):
 
     def _task_state(self) -> dict[str, Any]:
         return self._sim.task_state()
+
+    def _scene_snapshot(self) -> SceneSnapshot:
+        return self._sim.snapshot()
+
+    def _show_snapshot(self, snapshot: SceneSnapshot) -> None:
+        self._sim.show(snapshot)

@@ -445,6 +445,24 @@ class MujocoSim(SimState):
         q = data.xquat[bid]
         return Pose(data.xpos[bid], (q[1], q[2], q[3], q[0]))
 
+    def joint_positions(self) -> np.ndarray:
+        """The 7 arm joints, then the 2 fingers (a fresh array)."""
+        _, data, layout = self.require()
+        return np.concatenate([data.qpos[layout.arm_qpos], data.qpos[list(layout.finger_qpos)]])
+
+    def pose_for_render(self, joints: np.ndarray, bodies: dict[str, Pose]) -> None:
+        """Write the joints and free-body poses into qpos, then one kinematics pass (what the
+        renderer reads: body, geom and camera frames)."""
+        model, data, layout = self.require()
+        data.qpos[layout.arm_qpos] = joints[:7]
+        data.qpos[list(layout.finger_qpos)] = joints[7:9]
+        for name, pose in bodies.items():
+            adr = layout.free_bodies[name].qpos_adr
+            data.qpos[adr : adr + 3] = pose.position
+            data.qpos[adr + 3 : adr + 7] = _wxyz(pose.quaternion)
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_camlight(model, data)
+
     def set_free_body(self, name: str, pose: Pose) -> None:
         """Teleport a free scene body (zero velocity), then recompute the derived quantities."""
         _, data, layout = self.require()

@@ -489,6 +489,22 @@ class PyBulletSim(SimState):
         c, layout = self.require()
         return body_pose(c, layout.bodies[name])
 
+    def joint_positions(self) -> np.ndarray:
+        """The 7 arm joints, then the 2 fingers (a fresh array)."""
+        self.require()
+        return np.array(self._q_list)
+
+    def pose_for_render(self, joints: np.ndarray, bodies: dict[str, Pose]) -> None:
+        """Reset the movable joints and free bodies to the given poses (zero velocity: this
+        client only renders from it)."""
+        c, layout = self.require()
+        for j, v in zip(layout.movable, joints, strict=True):
+            pb.resetJointState(layout.robot, j, float(v), 0.0, physicsClientId=c)
+        for name, pose in bodies.items():
+            uid = layout.bodies[name].uid
+            pb.resetBasePositionAndOrientation(uid, list(pose.position), list(pose.quaternion), physicsClientId=c)
+        self._read_joints()
+
     def set_free_body(self, name: str, pose: Pose) -> None:
         """Teleport a free scene body (zero velocity)."""
         c, layout = self.require()
