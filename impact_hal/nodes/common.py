@@ -1,7 +1,8 @@
 """Pieces the node processes share: config + transport from the command line, logging, the
-`main()` of a node (`node_parser`, `run_node`), a latest-wins target inbox, a worker thread for
-publishing off the control thread, and the process / thread settings of a latency-critical loop
-(`LoopTuning`).
+`main()` of a node (`node_parser`, `run_node`), the run summary every node can write at exit
+(`--summary FILE`, `node_summary`), a latest-wins target inbox and the latency split of its
+targets (`TargetLatency`), a worker thread for publishing off the control thread, and the
+process / thread settings of a latency-critical loop (`LoopTuning`).
 
 Nothing here imports zenoh or a simulator; the node modules do, when they run.
 """
@@ -12,6 +13,7 @@ import argparse
 import ctypes
 import gc
 import itertools
+import json
 import logging
 import math
 import os
@@ -19,45 +21,58 @@ import queue
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from impact_hal.config import ImpactConfig, load_config
 from impact_hal.console import EXIT_BAD_INPUT
-from impact_hal.errors import ImpactError
+from impact_hal.errors import ConfigError, ImpactError
+from impact_hal.transport import keys
 from impact_hal.transport.codec import Header
 from impact_hal.transport.messages import CommandClaim, CommandKind, ControllerDiagnostics, Fault
 from impact_hal.transport.session import TransportConfig, add_transport_arguments, transport_from_args
 from impact_hal.types import ImpedanceTarget
 
+if TYPE_CHECKING:
+    from impact_hal.control.loop import TickTimer
+
 __all__ = [
     "COMMANDER_TIMEOUT",
+    "ENV_SUMMARY",
     "FOREIGN_WINDOW",
     "HOLD_FAULTS",
     "Arrival",
     "HoldWatch",
     "LoopTuning",
     "TargetInbox",
+    "TargetLatency",
     "Worker",
     "add_common_arguments",
+    "check_summary_path",
     "describe_hold",
     "load_node_config",
     "node_parser",
+    "node_summary",
     "node_transport",
     "run_node",
     "setup_logging",
+    "summary_paths",
+    "write_summary",
 ]
 
 log = logging.getLogger(__name__)
 
 
 def add_common_arguments(parser: argparse.ArgumentParser, *, name: str, config_required: bool = True) -> None:
-    """``--config``, ``--name``, ``--log-level`` and the transport flags of every node."""
+    """``--config``, ``--name``, ``--log-level``, ``--summary`` and the transport flags of every node."""
     parser.add_argument("--config", required=config_required, help="TOML config (robot, backend, [transport], ...)")
     parser.add_argument("--name", default=name, help=f"node name (health and liveliness; default {name})")
     parser.add_argument("--log-level", default=os.environ.get("IMPACT_LOG_LEVEL", "INFO"), help="logging level")
+    parser.add_argument(
+        "--summary", type=Path, default=None, metavar="FILE", help="write the node's run summary (JSON) here at exit"
+    )
     add_transport_arguments(parser)
 
 
@@ -106,20 +121,181 @@ def run_node(
     after: Callable[[argparse.Namespace, int], None] | None = None,
 ) -> int:
     """A node's `main`: parse `argv`, set up logging under the node's name, load the config and
-    `build` the node from the options and the config; bad input there (`bad_input`) is one error
-    line and exit code 2. Then run the node (its signal handling, session and loop are its own)
-    and return its exit code, after `after` (a closing note) if given."""
+    `build` the node from the options and the config; bad input there (`bad_input`, or a summary
+    path that cannot be written) is one error line and exit code 2. Then run the node (its signal
+    handling, session and loop are its own), write its run summary (`node_summary`) to
+    ``--summary FILE`` and to ``$IMPACT_SUMMARY_FILE`` (what `impact up --summary-json` sets)
+    if given, and return its exit code, after `after` (a closing note) if given."""
     args = parser.parse_args(argv)
     setup_logging(args.log_level, args.name)
+    try:
+        paths = summary_paths(args)
+    except ConfigError as exc:
+        log.error("%s", exc)
+        return EXIT_BAD_INPUT
     try:
         node = build(args, load_node_config(args.config))
     except bad_input as exc:
         log.error("%s", exc)
+        _write_all(paths, {"node": args.name, "exit": EXIT_BAD_INPUT, "error": str(exc)})
         return EXIT_BAD_INPUT
-    code = node.run()
+    code: int | None = None
+    try:
+        code = node.run()
+    except BaseException as exc:  # a second Ctrl-C (SystemExit), a bug: still say what the run did
+        _write_all(paths, {**node_summary(node, None), "error": f"{type(exc).__name__}: {exc}"})
+        raise
+    _write_all(paths, node_summary(node, code))
     if after is not None:
         after(args, code)
     return code
+
+
+# ---------------------------------------------------------------------------- run summaries
+
+ENV_SUMMARY = "IMPACT_SUMMARY_FILE"  # set by `impact up --summary-json`: where this node writes its summary
+
+
+def check_summary_path(path: str | Path, what: str = "--summary") -> Path:
+    """`path` as a file a summary can be written to (its folder is created): not a directory,
+    in a folder that exists or can be made and that is writable. `ConfigError` otherwise, so
+    a wrong path is refused before anything runs, not found out at exit."""
+    p = Path(path).expanduser()
+    if p.is_dir():
+        raise ConfigError(f"{what} {p}: is a directory; give a file path such as {p / 'summary.json'}")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{what} {p}: cannot create its folder {p.parent} ({exc.strerror or exc})") from None
+    if not os.access(p.parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise ConfigError(f"{what} {p}: not writable")
+    return p
+
+
+def summary_paths(args: argparse.Namespace) -> tuple[Path, ...]:
+    """Where a node writes its summary: ``--summary`` and ``$IMPACT_SUMMARY_FILE``, each checked."""
+    given: list[tuple[Path | str, str]] = []
+    if getattr(args, "summary", None):
+        given.append((args.summary, "--summary"))
+    if os.environ.get(ENV_SUMMARY):
+        given.append((os.environ[ENV_SUMMARY], f"${ENV_SUMMARY}"))
+    out: list[Path] = []
+    for path, what in given:
+        p = check_summary_path(path, what)
+        if p.resolve() not in {q.resolve() for q in out}:
+            out.append(p)
+    return tuple(out)
+
+
+def _jsonable(value: Any) -> Any:
+    """`value` with what JSON cannot hold replaced: NaN / inf -> null, numpy -> lists and
+    numbers, tuples -> lists, anything else unknown -> its str."""
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    tolist = getattr(value, "tolist", None)  # numpy arrays and scalars
+    if callable(tolist):
+        return _jsonable(tolist())
+    return str(value)
+
+
+def write_summary(path: str | Path, data: Mapping[str, Any]) -> None:
+    """Write `data` as JSON to `path` atomically (a temporary file beside it, then a rename), so
+    a reader never sees half a summary, even of a process killed while writing it."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(json.dumps(_jsonable(data), indent=1) + "\n")
+        os.replace(tmp, p)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _write_all(paths: Sequence[Path], data: Mapping[str, Any]) -> None:
+    for path in paths:
+        try:
+            write_summary(path, data)
+        except OSError as exc:
+            log.error("cannot write the summary to %s: %s", path, exc)
+
+
+def _key_counts(node: Any) -> dict[str, dict[str, int]]:
+    """Per key the node declared (relative to ``impact/<robot>/``), its `KeyStats` counts, zeros
+    included (`Node.counters` leaves zeros out: a subscriber that received nothing shows here)."""
+    key_stats = getattr(node, "key_stats", None)
+    if not callable(key_stats):
+        return {}
+    items = list(key_stats().items())
+    out: dict[str, dict[str, int]] = {}
+    for key, st in sorted(items):
+        parts = key.split("/", 2)  # impact/<robot>/<rest>
+        rel = parts[2] if len(parts) == 3 and parts[0] == keys.PREFIX else key
+        out[rel] = {
+            "sent": st.sent,
+            "received": st.received,
+            "accepted": st.accepted,
+            "dropped": st.dropped_total,
+            "lost": st.lost,
+            "reordered": st.reordered,
+            "resyncs": st.resyncs,
+            "callback_errors": st.callback_errors,
+        }
+    return out
+
+
+def node_summary(node: Any, code: int | None) -> dict[str, Any]:
+    """The run summary of a node (docs/processes.md, "Run summaries"), JSON-ready.
+
+    Common to every node: ``node``, ``exit`` (the code `run` returned; null if it raised),
+    ``uptime_s``, ``state`` (the ``state`` stream as this node saw it: sent, received, and
+    ``lost``, the states it missed by their sequence numbers; only where the node declared it),
+    ``camera`` (frames sent, received, lost over all ``camera/*`` keys; only where it declared
+    one), ``transport`` (every key's counts) and ``counters`` (its health counters). A node adds
+    its own with a ``summary() -> dict`` method, called after it stopped; its entries win, one
+    level deep (its ``camera`` dict adds to the common one). A summary that raises is reported
+    as ``summary_error``, never as a failed exit."""
+    out: dict[str, Any] = {"node": getattr(node, "name", None), "exit": code}
+    uptime = getattr(node, "uptime", None)
+    if isinstance(uptime, (int, float)):
+        out["uptime_s"] = round(float(uptime), 3)
+    per_key = _key_counts(node)
+    state = per_key.get("state")
+    if state is not None:
+        out["state"] = {"sent": state["sent"], "received": state["accepted"], "lost": state["lost"]}
+    cams = [c for k, c in per_key.items() if k.startswith("camera/")]
+    if cams:
+        out["camera"] = {
+            "frames_sent": sum(c["sent"] for c in cams),
+            "frames_received": sum(c["accepted"] for c in cams),
+            "frames_lost": sum(c["lost"] for c in cams),
+        }
+    own = getattr(node, "summary", None)
+    if callable(own):
+        try:
+            mine = own()
+        except Exception as exc:
+            log.exception("%s: its summary failed", out["node"])
+            out["summary_error"] = f"{type(exc).__name__}: {exc}"
+        else:
+            for k, v in dict(mine).items():
+                base = out.get(k)
+                out[k] = {**base, **v} if isinstance(base, dict) and isinstance(v, Mapping) else v
+    if per_key:
+        out["transport"] = per_key
+    counters = getattr(node, "counters", None)
+    if "counters" not in out and callable(counters):
+        try:
+            out["counters"] = counters()
+        except Exception as exc:  # pragma: no cover - counters are plain reads
+            out["counters_error"] = f"{type(exc).__name__}: {exc}"
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -251,6 +427,54 @@ class TargetInbox:
             "command.claims_refused": self.claims_refused,
             "command.releases": self.releases,
         }
+
+
+class TargetLatency:
+    """Where a target's time went on its way into a torque, per target, in the node that runs the
+    loop (a target hook: call it right after the first tick that used the target returned):
+
+    - ``publish_to_received``: header ``sent_ns`` (the sender's CLOCK_MONOTONIC when it encoded)
+      -> decoded by the subscriber (`Arrival.mono`). Meaningful on one host only (the clocks of
+      two machines differ); a header without ``sent_ns`` (0) is left out;
+    - ``received_to_taken``: decoded -> taken by the loop (`picked_at`, the loop's pick);
+    - ``taken_to_torque``: taken -> the tick's torque written (restamp, compute, write);
+    - ``publish_to_torque``: the whole way.
+
+    Each keeps its last `capacity` samples in a `TickTimer` ring (no allocation per target);
+    `summary` gives p50 / p99 / max in microseconds and the count."""
+
+    SPLITS = ("publish_to_received", "received_to_taken", "taken_to_torque", "publish_to_torque")
+
+    def __init__(self, picked_at: Callable[[], float], capacity: int = 1 << 14) -> None:
+        from impact_hal.control.loop import TickTimer  # lazy: the control package loads its kernel
+
+        self._picked_at = picked_at
+        self.timers: dict[str, TickTimer] = {name: TickTimer(capacity) for name in self.SPLITS}
+        self._sent, self._recv, self._taken, self._total = (self.timers[n] for n in self.SPLITS)
+
+    def __call__(self, arrival: Arrival) -> None:
+        done = time.monotonic_ns()
+        decoded = int(arrival.mono * 1e9)
+        taken = int(self._picked_at() * 1e9)
+        sent = arrival.header.sent_ns
+        if sent:
+            self._sent.record(decoded - sent)
+            self._total.record(done - sent)
+        self._recv.record(taken - decoded)
+        self._taken.record(done - taken)
+
+    def summary(self) -> dict[str, dict[str, float | int | None]]:
+        """Per split: ``p50_us``, ``p99_us``, ``max_us`` (null without samples) and ``n``."""
+        out: dict[str, dict[str, float | int | None]] = {}
+        for name, timer in self.timers.items():
+            n = timer.count
+            out[name] = {
+                "p50_us": round(timer.p50_us, 1) if n else None,
+                "p99_us": round(timer.p99_us, 1) if n else None,
+                "max_us": round(timer.max_us, 1) if n else None,
+                "n": n,
+            }
+        return out
 
 
 # Why a controller holds (fault bits of a holding diagnostics message), for a client's user:

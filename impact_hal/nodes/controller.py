@@ -65,6 +65,7 @@ from impact_hal.nodes.common import (
     Arrival,
     LoopTuning,
     TargetInbox,
+    TargetLatency,
     Worker,
     node_parser,
     node_transport,
@@ -222,6 +223,7 @@ class ControllerNode(Node):
         self.config = config
         self.robot: Robot | None = None
         self.worker: Worker | None = None
+        self._final_summary: dict[str, Any] | None = None  # frozen by on_stop, before the robot goes
         self._qos = dict(qos or {})  # channel name -> QoS, replacing keys.CHANNELS' defaults
         try:
             self._setup(config, opts, robot)
@@ -307,6 +309,8 @@ class ControllerNode(Node):
         # tick's publishing): the transport benchmark's clock
         self.target_hooks: list[Callable[[Arrival], None]] = []
         self.picked_at = 0.0  # CLOCK_MONOTONIC s when the loop took the newest target
+        self.latency = TargetLatency(lambda: self.picked_at)  # the summary's transport latency split
+        self.target_hooks.append(self.latency)
         self._ready = True
         log.info(
             "%s: %s backend, clock %s, state %.0f Hz, diagnostics %.0f Hz, cameras %s at %.0f fps, "
@@ -588,7 +592,11 @@ class ControllerNode(Node):
             self._tuning = None
 
     def summary(self) -> dict[str, Any]:
-        """What the run did (JSON-ready): time, final state, task state, stiffness, limits, counters."""
+        """What the run did (JSON-ready): time, final state, task state, stiffness, limits, tick
+        timing, the targets' latency split (`TargetLatency`), camera errors, counters. Frozen at
+        stop: after `on_stop` it returns what it said then (the robot is disconnected)."""
+        if self._final_summary is not None:
+            return self._final_summary
         robot, loop = self.robot, self.loop
         assert robot is not None
         last = loop.last_state
@@ -619,6 +627,9 @@ class ControllerNode(Node):
             "tau_max_step_nm": round(self.tau_max_step, 4),
             "tick_p50_us": round(loop.timer.p50_us, 1) if loop.ticks else None,
             "tick_p99_us": round(loop.timer.p99_us, 1) if loop.ticks else None,
+            "tick_max_us": round(loop.timer.max_us, 1) if loop.ticks else None,
+            "latency": self.latency.summary(),
+            "camera": {"errors": self.camera_errors},
             "overruns": self.overruns,
             "lockstep_timeouts": self.lockstep_timeouts,
             "hold_events": self.hold_events,
@@ -631,7 +642,8 @@ class ControllerNode(Node):
                 final = self._task_state(self.loop.last_state.stamp + self.dt)  # the loop has stopped
                 if final is not None:
                     self._task_pub.put(final())  # the end state, success included, for whoever listens
-            text = json.dumps(self.summary())
+            self._final_summary = self.summary()
+            text = json.dumps(self._final_summary)
             path = self.options.summary
             if path is not None:  # first: the print below may find stdout gone (a `| tee` killed by Ctrl-C)
                 try:
@@ -693,7 +705,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-timeout", type=float, default=d.start_timeout, help="lockstep: wall s for the first")
     p.add_argument("--sim-seconds", type=float, default=d.sim_seconds, help="stop after this backend time (0: never)")
     p.add_argument("--seed", type=int, default=None, help="scene seed of the reset (default: the config's)")
-    p.add_argument("--summary", type=Path, default=None, help="write the run summary JSON here at exit")
     p.add_argument(
         "--rt-priority", type=int, default=d.rt_priority, help="SCHED_FIFO priority of the loop thread (0: none)"
     )

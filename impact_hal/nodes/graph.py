@@ -28,7 +28,14 @@ newest `Health`) is printed on stderr when something changes.
 
 Exit status: 0 when stopped by SIGINT / SIGTERM or when an ``exit_graph_on_done`` node exits 0
 (and everything then stopped cleanly); 1 when a required node dies, or a node had to be killed
-or failed while stopping; 2 for a bad graph file.
+or failed while stopping, or the summary could not be written; 2 for a bad graph file or a
+summary path that cannot be written.
+
+``--summary-json FILE``: each node is given its own summary file in a temporary folder
+(``$IMPACT_SUMMARY_FILE``, which `nodes.common.run_node` writes at the node's exit); once every
+node has stopped (bounded: SIGKILL after `grace`), however the graph ended, `impact up` writes
+one JSON object ``{"graph": {...}, "nodes": {name: summary or {"missing": why}}, "exit": N}``
+(docs/processes.md, "Run summaries").
 """
 
 from __future__ import annotations
@@ -38,9 +45,11 @@ import contextlib
 import ctypes
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -52,6 +61,7 @@ from typing import IO, Any
 from impact_hal.config import read_toml
 from impact_hal.console import run_command
 from impact_hal.errors import ConfigError
+from impact_hal.nodes.common import ENV_SUMMARY, check_summary_path, write_summary
 from impact_hal.transport.keys import validate_name
 from impact_hal.transport.session import ENV_CONNECT, ENV_LISTEN, ENV_MODE, ENV_PORT, ENV_SECURITY, TransportConfig
 
@@ -214,8 +224,11 @@ class Graph:
         status: IO[str] | None = None,
         health: bool = True,
         env: Mapping[str, str] | None = None,
+        summary: Path | None = None,
     ) -> None:
         self.spec = spec
+        self.summary_path = summary  # --summary-json: where `run` writes every node's summary
+        self._summary_dir: Path | None = None
         self.out = status if status is not None else sys.stderr
         self._env = dict(os.environ if env is None else env)
         self._procs: list[_Proc] = []
@@ -299,6 +312,9 @@ class Graph:
 
     def _spawn(self, spec: NodeSpec) -> _Proc:
         env = {**self._env, **transport_env(self.spec.transport), "PYTHONUNBUFFERED": "1", **spec.env}
+        env.pop(ENV_SUMMARY, None)  # one inherited path would have every node write the same file
+        if self._summary_dir is not None:
+            env[ENV_SUMMARY] = str(self._summary_dir / f"{spec.name}.json")
         popen = subprocess.Popen(
             list(spec.argv),
             env=env,
@@ -365,32 +381,17 @@ class Graph:
         self._finish(f"{signal.Signals(signum).name} received", 0)
 
     def run(self) -> int:
-        """Start the nodes, supervise them, stop them; the exit status (module docstring)."""
+        """Start the nodes, supervise them, stop them, write the summary; the exit status (module docstring)."""
         previous = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 previous[sig] = signal.signal(sig, self._on_signal)
+        code = 1
+        t0 = time.monotonic()
         try:
-            self._start_health()
-            for spec in self.spec.nodes:
-                if self._stop.is_set():
-                    break
-                try:
-                    self._procs.append(self._spawn(spec))
-                except OSError as exc:
-                    self._finish(f"cannot start node {spec.name} ({' '.join(spec.argv)}): {exc}", 1)
-            self._write(f"[{self.spec.name}] started {len(self._procs)} node(s); Ctrl-C stops them\n")
-            while not self._stop.wait(POLL_S):
-                self._check_children()
-                self._maybe_table()
-            self._write(f"[{self.spec.name}] stopping: {self._reason}\n")
-            clean = self._stop_all()
-            for pump in self._pumps:  # the nodes' last lines before the final table
-                pump.join(timeout=1.0)
-            code = self._code if clean else max(self._code, 1)
-            self._maybe_table(force=True)
-            self._write(f"[{self.spec.name}] exit status {code}\n")
-            return code
+            if self.summary_path is not None:
+                self._summary_dir = Path(tempfile.mkdtemp(prefix=f"impact-up-{self.spec.name}-"))
+            code = self._supervise()
         finally:
             for p in self._procs:  # whatever happens, leave no process behind
                 if p.popen.poll() is None:
@@ -398,23 +399,110 @@ class Graph:
                     p.popen.wait()
             if self._monitor is not None:
                 self._monitor.close()
+            if self.summary_path is not None and not self._write_summary(code, time.monotonic() - t0):
+                code = max(code, 1)
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+        self._write(f"[{self.spec.name}] exit status {code}\n")
+        return code
+
+    def _supervise(self) -> int:
+        """Start the nodes, watch them until the graph stops, stop them; the exit status."""
+        self._start_health()
+        for spec in self.spec.nodes:
+            if self._stop.is_set():
+                break
+            try:
+                self._procs.append(self._spawn(spec))
+            except OSError as exc:
+                self._finish(f"cannot start node {spec.name} ({' '.join(spec.argv)}): {exc}", 1)
+        self._write(f"[{self.spec.name}] started {len(self._procs)} node(s); Ctrl-C stops them\n")
+        while not self._stop.wait(POLL_S):
+            self._check_children()
+            self._maybe_table()
+        self._write(f"[{self.spec.name}] stopping: {self._reason}\n")
+        clean = self._stop_all()
+        for pump in self._pumps:  # the nodes' last lines before the final table
+            pump.join(timeout=1.0)
+        code = self._code if clean else max(self._code, 1)
+        self._maybe_table(force=True)
+        return code
+
+    # ------------------------------------------------------------------ summary
+
+    def _node_summary(self, spec: NodeSpec) -> dict[str, Any]:
+        """What `spec`'s node wrote at its exit, with its process status, or why there is none."""
+        proc = next((p for p in self._procs if p.spec is spec), None)
+        if proc is None:
+            return {"missing": "not started (the graph stopped before it, or it could not start)"}
+        rc = proc.popen.returncode
+        path = self._summary_dir / f"{spec.name}.json" if self._summary_dir is not None else None
+        if path is not None and path.is_file():
+            try:
+                data = json.loads(path.read_text())
+            except (OSError, ValueError) as exc:
+                return {"missing": f"unreadable summary ({exc})", "returncode": rc}
+            if isinstance(data, dict):
+                return {**data, "returncode": rc}
+            return {"missing": "its summary is not a JSON object", "returncode": rc}
+        if proc.killed:
+            why = f"killed (SIGKILL) after the {self.spec.grace:g} s grace, before it wrote one"
+        elif rc not in _CLEAN:
+            why = f"exited with status {rc} without writing one"
+        else:
+            why = f"exited with status {rc} without writing one (not a node that runs `nodes.common.run_node`)"
+        return {"missing": why, "returncode": rc}
+
+    def _write_summary(self, code: int, wall: float) -> bool:
+        """Collect the nodes' summaries into `summary_path` (module docstring); False if that failed."""
+        assert self.summary_path is not None
+        src = self.spec.source
+        data = {
+            "graph": {
+                "name": self.spec.name,
+                "file": None if src is None else str(src),
+                "robot": self.spec.robot,
+                "reason": self._reason or "the graph runner failed",
+                "wall_s": round(wall, 3),
+            },
+            "nodes": {spec.name: self._node_summary(spec) for spec in self.spec.nodes},
+            "exit": code,
+        }
+        try:
+            write_summary(self.summary_path, data)
+        except OSError as exc:
+            self._write(f"[{self.spec.name}] cannot write the summary to {self.summary_path}: {exc}\n")
+            return False
+        finally:
+            if self._summary_dir is not None:
+                shutil.rmtree(self._summary_dir, ignore_errors=True)
+        self._write(f"[{self.spec.name}] summary written to {self.summary_path}\n")
+        return True
 
 
-def run_up(path: str | Path, *, port: int | None = None, grace: float | None = None, health: bool = True) -> int:
-    """`impact up`: load the graph, apply command-line overrides, run it."""
+def run_up(
+    path: str | Path,
+    *,
+    port: int | None = None,
+    grace: float | None = None,
+    health: bool = True,
+    summary_json: str | Path | None = None,
+) -> int:
+    """`impact up`: load the graph, apply command-line overrides, check the summary path, run it."""
     spec = load_graph(path)
     cfg = spec.transport.with_env()
     if port is not None:
         cfg = replace(cfg, port=port)
     spec = replace(spec, transport=cfg, grace=spec.grace if grace is None else grace)
-    return Graph(spec, health=health).run()
+    summary = None if summary_json is None else check_summary_path(summary_json, "--summary-json")
+    return Graph(spec, health=health, summary=summary).run()
 
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Start a graph of node processes (configs/graph/*.toml), show their health, stop them on Ctrl-C."""
-    return run_up(args.graph, port=args.zenoh_port, grace=args.grace, health=not args.no_status)
+    return run_up(
+        args.graph, port=args.zenoh_port, grace=args.grace, health=not args.no_status, summary_json=args.summary_json
+    )
 
 
 def add_up_arguments(parser: argparse.ArgumentParser) -> None:
@@ -423,6 +511,12 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh-port", type=int, default=None, help="loopback rendezvous port for the whole graph")
     parser.add_argument("--grace", type=float, default=None, help="s between SIGINT and SIGKILL when stopping")
     parser.add_argument("--no-status", action="store_true", help="no health table (no zenoh session in impact up)")
+    parser.add_argument(
+        "--summary-json",
+        default=None,
+        metavar="FILE",
+        help="when the graph ends, write every node's run summary (tick timing, latency, losses) to FILE",
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:  # pragma: no cover - `impact up` is the entry point

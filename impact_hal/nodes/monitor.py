@@ -104,7 +104,7 @@ class MonitorNode(Node):
         self.view = view
         self.period = 1.0 / rate
         self._bodies = GraspFollower(scene) if scene is not None else None
-        self._lock = threading.Lock()
+        self._latest_lock = threading.Lock()  # the latest inputs (not Node._lock, which guards the key counters)
         self._state: RobotObservation | None = None
         self._target: ImpedanceTarget | None = None
         self._diag: ControllerDiagnostics | None = None
@@ -135,12 +135,12 @@ class MonitorNode(Node):
         self._frames[frame.name] = frame
 
     def _on_health(self, h: Health) -> None:
-        with self._lock:
+        with self._latest_lock:
             self._health.append(h)
             del self._health[:-256]
 
     def _on_event(self, e: EpisodeEvent) -> None:
-        with self._lock:
+        with self._latest_lock:
             self._events.append(e)
 
     # ------------------------------------------------------------------ drawing
@@ -156,7 +156,7 @@ class MonitorNode(Node):
         if obs is not None and obs.stamp >= self._drawn_stamp + self.period:
             self._drawn_stamp = obs.stamp
             self._draw_state(obs)
-        with self._lock:
+        with self._latest_lock:
             health, self._health = self._health, []
             events, self._events = self._events, []
         task = self._task
@@ -214,6 +214,10 @@ class MonitorNode(Node):
         self._node_status[h.node] = now
         level = {Status.OK: "INFO", Status.DEGRADED: "WARN", Status.FAULT: "ERROR"}[h.status]
         self.view.log_text("health", f"{h.node}: {h.status.name} {h.detail}".rstrip(), level=level)
+
+    def summary(self) -> dict[str, Any]:
+        """The monitor's part of its run summary (`nodes.common.node_summary`): what it drew."""
+        return {"drawn": dict(self.drawn)}
 
     def on_stop(self) -> None:
         try:

@@ -92,7 +92,7 @@ class RecorderNode(Node):
             self.close()
             raise
         self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue(queue_size)
-        self._lock = threading.Lock()
+        self._latest_lock = threading.Lock()  # the latest inputs (not Node._lock, which guards the key counters)
         self._frames: dict[str, CameraFrame] = {}
         self._diag: ControllerDiagnostics | None = None
         self._target: ImpedanceTarget | None = None
@@ -130,7 +130,7 @@ class RecorderNode(Node):
         self._target = target
 
     def _on_event(self, event: EpisodeEvent) -> None:
-        with self._lock:
+        with self._latest_lock:
             if event.kind == EpisodeKind.START:
                 if self._recording:
                     self._post(self._discard)
@@ -145,7 +145,7 @@ class RecorderNode(Node):
                 self._post(self._save if event.kind == EpisodeKind.RETAIN else self._discard)
 
     def _on_state(self, obs: RobotObservation) -> None:
-        with self._lock:
+        with self._latest_lock:
             prev, self._prev = self._prev, obs
             if not self._recording:
                 return
@@ -239,7 +239,7 @@ class RecorderNode(Node):
                     self.writer.discard_episode()
                 except Exception:
                     log.exception("%s: discard failed", self.name)
-                with self._lock:
+                with self._latest_lock:
                     self._recording = False
 
     def flush(self, timeout: float = 30.0) -> None:
@@ -254,9 +254,18 @@ class RecorderNode(Node):
         own = {f"recorder.{k}": v for k, v in self.counts.items()}
         return {**super().counters(), **own, "recorder.episodes": self.writer.num_episodes}
 
+    def summary(self) -> dict[str, Any]:
+        """The recorder's part of its run summary (`nodes.common.node_summary`): the dataset, its
+        episodes in total, and this run's counts (frames, saved, discarded, dropped, ...)."""
+        return {
+            "dataset": str(self.writer.root),
+            "episodes_total": self.writer.num_episodes,
+            "recorded": dict(self.counts),
+        }
+
     def on_stop(self) -> None:
         """Finish the queue, drop an unfinished episode, finalize the dataset."""
-        with self._lock:
+        with self._latest_lock:
             self._recording = False
         self._jobs.put(None)
         self._worker.join(60.0)

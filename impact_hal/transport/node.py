@@ -387,6 +387,11 @@ class Node:
         self._status = Status(status)
         self._detail = detail
 
+    def key_stats(self) -> dict[str, KeyStats]:
+        """The counters of every key this node declared, zeros included, by full key (a copy)."""
+        with self._lock:
+            return dict(self._stats)
+
     def counters(self) -> dict[str, int]:
         """All counters, named ``<key relative to impact/<robot>/>.<counter>``."""
         with self._lock:
