@@ -446,8 +446,9 @@ class SceneSnapshot:
 
     def __post_init__(self) -> None:
         _finite(self, "stamp", self.stamp)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
-            raise ValidationError(f"SceneSnapshot.seed: expected an int, got {self.seed!r}")
+        seed = self.seed
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not -(2**63) <= seed < 2**63:
+            raise ValidationError(f"SceneSnapshot.seed: expected a 64-bit int, got {self.seed!r}")
         object.__setattr__(self, "seed", int(self.seed))
         joints = _array(self, "joints", self.joints, None)
         if joints.ndim != 1 or joints.size == 0:

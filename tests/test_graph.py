@@ -56,13 +56,18 @@ def _pids(text: str, names: list[str]) -> dict[str, int]:
 def test_the_demo_graph_parses_and_its_paths_exist() -> None:
     spec = load_graph(REPO / "configs" / "graph" / "wipe_demo.toml")
     names = [n.name for n in spec.nodes]
-    assert names == ["controller", "teleop", "monitor"]
+    assert names == ["camera", "controller", "teleop", "monitor"]
     by = {n.name: n for n in spec.nodes}
     assert by["teleop"].exit_graph_on_done and by["controller"].required and not by["monitor"].required
     ctrl = by["controller"].argv
     assert ctrl[:3] == (sys.executable, "-m", "impact_hal.nodes.controller")
     assert Path(ctrl[ctrl.index("--config") + 1]).is_file()
     assert ctrl[ctrl.index("--clock") + 1] == "lockstep"
+    # the controller renders nothing: the camera node draws its snapshots, from the same config
+    assert ctrl[ctrl.index("--cameras") + 1] == "snapshot" and by["camera"].required
+    cam = by["camera"].argv
+    assert cam[:3] == (sys.executable, "-m", "impact_hal.nodes.camera")
+    assert Path(cam[cam.index("--config") + 1]).resolve() == Path(ctrl[ctrl.index("--config") + 1]).resolve()
     period = float(ctrl[ctrl.index("--period") + 1])
     tele = by["teleop"].argv
     assert float(tele[tele.index("--rate") + 1]) == pytest.approx(1.0 / period)  # one target per period
@@ -77,7 +82,7 @@ def test_the_deploy_graph_runs_the_policy_beside_a_learned_law_controller() -> N
 
     spec = load_graph(REPO / "configs" / "graph" / "deploy_policy.toml")
     by = {n.name: n for n in spec.nodes}
-    assert set(by) == {"controller", "policy", "monitor"}
+    assert set(by) == {"camera", "controller", "policy", "monitor"}
     ctrl, pol = by["controller"].argv, by["policy"].argv
     assert ctrl[:3] == (sys.executable, "-m", "impact_hal.nodes.controller")
     assert pol[:3] == (sys.executable, "-m", "impact_hal.nodes.policy")

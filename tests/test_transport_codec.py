@@ -43,7 +43,7 @@ def test_every_type_round_trips_exactly(msg: object) -> None:
 
 
 def test_all_types_registered() -> None:
-    assert len(codec.MESSAGE_TYPES) == len(TypeId) == 15
+    assert len(codec.MESSAGE_TYPES) == len(TypeId) == 16
     for cls in codec.MESSAGE_TYPES:
         assert codec._BY_ID[codec.type_id_of(cls)][0] is cls
 

@@ -48,6 +48,7 @@ from impact_hal.types import (
     GripperState,
     ImpedanceTarget,
     Pose,
+    SceneSnapshot,
     TeleopSample,
     Twist,
     Wrench,
@@ -73,6 +74,7 @@ ALLOWED_FLAGS = {
     "EpisodeEvent": 0,
     "CommandClaim": 0,
     "TaskState": 0b1111,
+    "SceneSnapshot": 0,
 }
 
 # Binary-exact values where possible, so every other language reads the same numbers.
@@ -153,6 +155,10 @@ def _cases() -> dict[str, Callable[[], Any]]:
         "task_state_ink_success": lambda: TaskState(40.0, "wipe", True, 1.0, (True,) * len(INK)),
         "task_state_plug": lambda: TaskState(3.0, "plug", False, None, (), 0.0046875),
         "task_state_plug_inserted_success": lambda: TaskState(30.0, "plug", True, None, (), 0.0125, True),
+        "scene_snapshot": lambda: SceneSnapshot(
+            12.5, 7, [0.5, -0.25, 0.125, -2.0, 0.0, 1.5, 0.75, 0.03125, 0.03125], [[0.5, 0.0, 0.25, *Q]], INK
+        ),
+        "scene_snapshot_no_bodies": lambda: SceneSnapshot(0.0, -1, [0.0] * 9, np.zeros((0, 7)), ()),
         "command_claim": lambda: CommandClaim(CommandKind.CLAIM, 6.5, "teleop"),
         "command_release": lambda: CommandClaim(CommandKind.RELEASE, 7.0, ""),
         "controller_diagnostics": lambda: _diagnostics(False),

@@ -68,6 +68,11 @@ class SceneRenderer:
         self.cameras = names
         self._robot = create_robot(config)
         self._robot.connect()
+        try:  # the first render opens the GL context (100s of ms): here, not on the first frame asked for
+            self.render(self._robot.scene_snapshot())
+        except BaseException:
+            self._robot.disconnect()
+            raise
 
     def render(self, snapshot: SceneSnapshot) -> dict[str, CameraFrame]:
         """Pose the scene as `snapshot` says and read each camera; frames carry its stamp."""

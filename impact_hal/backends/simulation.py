@@ -344,6 +344,10 @@ class SimState(abc.ABC):
         """(position, 3x3 rotation) of scene body `name` in the world (= base) frame."""
 
     @abc.abstractmethod
+    def body_pose(self, name: str) -> Pose:
+        """World (= base) pose of a scene body."""
+
+    @abc.abstractmethod
     def joint_positions(self) -> np.ndarray:
         """The arm's 7 joint positions, then the 2 fingers' (a fresh array)."""
 
@@ -361,8 +365,7 @@ class SimState(abc.ABC):
         """The state a renderer needs to draw this instant (see `SceneSnapshot`)."""
         rows = np.zeros((len(self.free_bodies), 7))
         for row, name in zip(rows, self.free_bodies, strict=True):
-            position, rotation = self.body_frame(name)
-            pose = Pose.from_rotation(np.array(position), np.array(rotation))
+            pose = self.body_pose(name)
             row[:3], row[3:] = pose.position, pose.quaternion
         erased = self.tracker.erased.copy() if self.tracker is not None else np.zeros(0, dtype=bool)
         return SceneSnapshot(self.time, self.seed, self.joint_positions(), rows, erased)  # type: ignore[attr-defined]

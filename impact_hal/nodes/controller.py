@@ -48,6 +48,7 @@ import logging
 import math
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -58,7 +59,7 @@ import numpy as np
 
 from impact_hal.config import ImpactConfig, create_robot
 from impact_hal.control import ControlDiagnostics, ControlLoop, build_controller
-from impact_hal.errors import ConfigError, ImpactError
+from impact_hal.errors import ConfigError, ImpactError, UnsupportedOperationError
 from impact_hal.nodes.clock import SPIN, Boundary, make_pacer
 from impact_hal.nodes.common import (
     LOOP_SWITCH_INTERVAL,
@@ -72,6 +73,7 @@ from impact_hal.nodes.common import (
     run_node,
 )
 from impact_hal.transport import keys
+from impact_hal.transport.codec import Header
 from impact_hal.transport.keys import QoS
 from impact_hal.transport.messages import (
     CommandClaim,
@@ -84,7 +86,7 @@ from impact_hal.transport.messages import (
 )
 from impact_hal.transport.node import Node
 from impact_hal.transport.watchdog import DEFAULT_TIMEOUT
-from impact_hal.types import ArmState, CameraFrame, ImpedanceTarget, Wrench
+from impact_hal.types import ArmState, CameraFrame, ImpedanceTarget, SceneSnapshot, Wrench
 
 if TYPE_CHECKING:
     import zenoh
@@ -111,6 +113,9 @@ REJECTION_FAULTS: dict[str, Fault] = {
 }
 
 
+CAMERA_MODES = ("inline", "snapshot")
+
+
 @dataclass(frozen=True)
 class ControllerOptions:
     """Rates, clock and watchdog of the controller node (the command-line flags)."""
@@ -119,6 +124,8 @@ class ControllerOptions:
     state_rate: float = 250.0  # Hz of backend time; at most the control rate
     diagnostics_rate: float = 50.0  # Hz
     camera_fps: float = 30.0  # per camera; 0 = no frames
+    cameras: str = "inline"  # inline: read / render the cameras here; snapshot: scene snapshots for camera nodes
+    camera_wait: float = 30.0  # lockstep + snapshot: wall s to wait for a camera node before the first tick
     target_timeout: float | None = None  # s of the clock in use; None: the config's, else 0.1
     period: float = 0.02  # s, lockstep policy period
     lockstep_timeout: float = 2.0  # wall s to wait for a period's target (0 = forever)
@@ -136,9 +143,20 @@ class ControllerOptions:
         for name in ("state_rate", "diagnostics_rate"):
             if not getattr(self, name) > 0.0:
                 raise ConfigError(f"{name} must be > 0 Hz, got {getattr(self, name)}")
-        for name in ("camera_fps", "lockstep_timeout", "start_timeout", "sim_seconds", "spin", "progress", "task_rate"):
+        for name in (
+            "camera_fps",
+            "camera_wait",
+            "lockstep_timeout",
+            "start_timeout",
+            "sim_seconds",
+            "spin",
+            "progress",
+            "task_rate",
+        ):
             if not getattr(self, name) >= 0.0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.cameras not in CAMERA_MODES:
+            raise ConfigError(f"cameras must be one of {list(CAMERA_MODES)}, got {self.cameras!r}")
         if self.target_timeout is not None and not self.target_timeout > 0.0:
             raise ConfigError(f"target_timeout must be > 0 s, got {self.target_timeout}")
         if not 0 <= self.rt_priority <= 99:
@@ -262,12 +280,33 @@ class ControllerNode(Node):
         self._state_pub = self.publisher(keys.state(robot_name), RobotObservation, qos=qos("state"))
         self._diag_pub = self.publisher(keys.diagnostics(robot_name), ControllerDiagnostics, qos=qos("diagnostics"))
         self._edge_health_pub = self.publisher(keys.health(robot_name), Health)
-        cams = list(self.robot.cameras) if opts.camera_fps > 0.0 else []
-        for cam in cams:  # the first read sets up a renderer (an EGL context: 100s of ms): not in the loop
-            with contextlib.suppress(ImpactError):  # a real camera may have no frame yet
-                self.robot.cameras[cam].read()
+        self._snapshots = opts.cameras == "snapshot" and opts.camera_fps > 0.0
+        self._snap_pub = None
+        self.snapshots_sent = 0
+        self._expected_cams: tuple[str, ...] = ()  # lockstep: cameras whose frames a boundary waits for
+        self._drawn = threading.Condition()
+        self._drawn_stamp: dict[str, float] = {}  # newest frame stamp per camera (lockstep + snapshot)
+        self._snap_stamps: list[float] = []  # stamps of the snapshots not yet known to be drawn
+        self.frame_waits = 0  # boundaries that waited for a camera node
+        self.frame_wait_timeouts = 0
+        if self._snapshots:  # camera nodes render; this process only says what to draw, when
+            try:
+                self.robot.scene_snapshot()
+            except UnsupportedOperationError as exc:
+                raise ConfigError(f"--cameras snapshot: {exc}; read the cameras here with --cameras inline") from None
+            self._snap_pub = self.publisher(keys.snapshot(robot_name), SceneSnapshot, qos=qos("snapshot"))
+            if not self._realtime:  # lockstep waits for the frames it asked for (`_wait_for_frames`)
+                self._expected_cams = tuple(c.name for c in config.cameras)
+                self.subscribe_headers(keys.cameras_all(robot_name), CameraFrame, self._on_frame_header)
+            cams = []
+            self._cams = _CameraSchedule(["snapshot"], opts.camera_fps, self.robot.now())
+        else:
+            cams = list(self.robot.cameras) if opts.camera_fps > 0.0 else []
+            for cam in cams:  # the first read sets up a renderer (an EGL context: 100s of ms): not in the loop
+                with contextlib.suppress(ImpactError):  # a real camera may have no frame yet
+                    self.robot.cameras[cam].read()
+            self._cams = _CameraSchedule(cams, opts.camera_fps, self.robot.now())
         self._cam_pubs = {c: self.publisher(keys.camera(robot_name, c), CameraFrame, qos=qos("camera")) for c in cams}
-        self._cams = _CameraSchedule(cams, opts.camera_fps, self.robot.now())
         self._task = _scene_task(self.robot) if self.simulated and opts.task_rate > 0.0 else None
         self._task_pub = (
             self.publisher(keys.task(robot_name), TaskState, qos=qos("task")) if self._task is not None else None
@@ -403,7 +442,53 @@ class ControllerNode(Node):
 
     def publish_boundary(self, state: ArmState) -> None:
         """Lockstep: publish `state`, the one at the start of a period (what the operator answers)."""
+        self._wait_for_frames(state.stamp)
         self._publish_state(state, self.robot.ft.read())  # type: ignore[union-attr]
+
+    def _on_frame_header(self, key: str, header: Header) -> None:
+        with self._drawn:
+            name = key.rsplit("/", 1)[-1]
+            self._drawn_stamp[name] = max(header.stamp, self._drawn_stamp.get(name, -math.inf))
+            self._drawn.notify_all()
+
+    def _wait_for_frames(self, stamp: float) -> None:
+        """Lockstep with camera nodes: before the boundary state at `stamp` goes out, wait until
+        every camera's frame of each snapshot taken before it has arrived, so every subscriber
+        (recorder, monitor) gets every frame and a run is repeatable. The snapshot of this very
+        tick is drawn during the period, in parallel with the physics (the policy node waits
+        for it itself: --frame-wait). Bounded by --lockstep-timeout; a timeout is counted."""
+        if not self._expected_cams:
+            return
+        due = [t for t in self._snap_stamps if t < stamp - 1e-9]
+        if not due:
+            return
+        want = max(due)
+        timeout = self.options.lockstep_timeout or None
+        deadline = None if timeout is None else time.monotonic() + timeout
+
+        def drawn() -> bool:
+            return all(self._drawn_stamp.get(c, -math.inf) >= want - 1e-9 for c in self._expected_cams)
+
+        with self._drawn:
+            if not drawn():
+                self.frame_waits += 1
+            while not drawn() and not self.stopping:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0.0:
+                    self.frame_wait_timeouts += 1
+                    if self.frame_wait_timeouts in (1, 10, 100) or self.frame_wait_timeouts % 1000 == 0:
+                        have = {c: self._drawn_stamp.get(c) for c in self._expected_cams}
+                        log.warning(
+                            "%s: no frames of t=%.6f s from the camera nodes within %.1f s (newest: %s; %d so far)",
+                            self.name,
+                            want,
+                            timeout,
+                            have,
+                            self.frame_wait_timeouts,
+                        )
+                    break
+                self._drawn.wait(0.05 if left is None else min(left, 0.05))
+        self._snap_stamps = [t for t in self._snap_stamps if t >= stamp - 1e-9]
 
     # ------------------------------------------------------------ per tick
 
@@ -521,6 +606,13 @@ class ControllerNode(Node):
         robot = self.robot
         assert robot is not None
         assert self.worker is not None
+        if self._snap_pub is not None:  # --cameras snapshot: what to draw, read here, sent off the loop
+            snap = robot.scene_snapshot()
+            self.worker.post(lambda p=self._snap_pub, m=snap: p.put(m))
+            self.snapshots_sent += 1
+            if self._expected_cams:
+                self._snap_stamps.append(snap.stamp)
+            return
         for cam in names:
             try:
                 frame = robot.cameras[cam].read()  # in simulation: renders now, on this thread
@@ -573,7 +665,23 @@ class ControllerNode(Node):
 
     # ------------------------------------------------------------ lifecycle
 
+    def _wait_for_camera_nodes(self) -> None:
+        """Lockstep with --cameras snapshot: the frames of the first states must not be lost to a
+        camera node still starting, so wait (bounded by --camera-wait) until one subscribes."""
+        pub, wait = self._snap_pub, self.options.camera_wait
+        if pub is None or self._realtime or wait <= 0.0 or pub.matched():
+            return
+        log.info("%s: waiting up to %.0f s for a camera node (python -m impact_hal.nodes.camera)", self.name, wait)
+        deadline = time.monotonic() + wait
+        while not pub.matched():
+            if self.wait(0.02):
+                return
+            if time.monotonic() > deadline:
+                log.warning("%s: no camera node subscribed within %.0f s; running without frames", self.name, wait)
+                return
+
     def spin(self) -> None:
+        self._wait_for_camera_nodes()
         self._wall0 = time.monotonic()
         opts = self.options
         tuning = LoopTuning(rt_priority=opts.rt_priority) if opts.tuning else None
@@ -629,7 +737,13 @@ class ControllerNode(Node):
             "tick_p99_us": round(loop.timer.p99_us, 1) if loop.ticks else None,
             "tick_max_us": round(loop.timer.max_us, 1) if loop.ticks else None,
             "latency": self.latency.summary(),
-            "camera": {"errors": self.camera_errors},
+            "camera": {
+                "errors": self.camera_errors,
+                "mode": self.options.cameras,
+                "snapshots_sent": self.snapshots_sent,
+                "frame_waits": self.frame_waits,
+                "frame_wait_timeouts": self.frame_wait_timeouts,
+            },
             "overruns": self.overruns,
             "lockstep_timeouts": self.lockstep_timeouts,
             "hold_events": self.hold_events,
@@ -698,6 +812,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("realtime", "lockstep"), default=d.clock, help="wall-paced or lockstep")
     p.add_argument("--state-rate", type=float, default=d.state_rate, help="state publication rate, Hz (<= 1000)")
     p.add_argument("--diagnostics-rate", type=float, default=d.diagnostics_rate, help="diagnostics rate, Hz")
+    p.add_argument(
+        "--cameras",
+        choices=CAMERA_MODES,
+        default=d.cameras,
+        help="inline: render / read the cameras in this process; snapshot: publish scene snapshots at "
+        "--camera-fps for camera nodes (python -m impact_hal.nodes.camera) to render",
+    )
+    p.add_argument(
+        "--camera-wait",
+        type=float,
+        default=d.camera_wait,
+        help="lockstep with --cameras snapshot: wall s to wait for a camera node to subscribe (0: do not wait)",
+    )
     p.add_argument("--camera-fps", type=float, default=d.camera_fps, help="frames per second per camera (0: none)")
     p.add_argument("--target-timeout", type=float, default=None, help="watchdog, s of the clock in use (0.1)")
     p.add_argument("--period", type=float, default=d.period, help="lockstep: policy period, s (20 ms = 20 ticks)")
@@ -729,6 +856,8 @@ def _build(args: argparse.Namespace, config: ImpactConfig) -> ControllerNode:
         state_rate=args.state_rate,
         diagnostics_rate=args.diagnostics_rate,
         camera_fps=args.camera_fps,
+        cameras=args.cameras,
+        camera_wait=args.camera_wait,
         target_timeout=args.target_timeout,
         period=args.period,
         lockstep_timeout=args.lockstep_timeout,

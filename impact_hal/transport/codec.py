@@ -42,6 +42,7 @@ from impact_hal.types import (
     GripperState,
     ImpedanceTarget,
     Pose,
+    SceneSnapshot,
     TeleopSample,
     Twist,
     Wrench,
@@ -87,6 +88,7 @@ Message = (
     | EpisodeEvent
     | CommandClaim
     | TaskState
+    | SceneSnapshot
 )
 T = TypeVar("T")
 
@@ -109,6 +111,7 @@ class TypeId(IntEnum):
     EPISODE_EVENT = 13
     COMMAND_CLAIM = 14
     TASK_STATE = 15
+    SCENE_SNAPSHOT = 16
 
 
 # Flag bits (header bytes 6-7), per type.
@@ -201,6 +204,9 @@ _EPISODE = struct.Struct("<BBHI")
 _CLAIM = struct.Struct("<BBHI")  # kind, node name length, reserved u16, reserved u32
 _U8 = struct.Struct("<B")
 _TASK = struct.Struct("<HBBIdd")  # ink cells, task name length, reserved u8, reserved u32, erased, depth
+_SNAPSHOT = struct.Struct("<qHHII")  # seed, joints, free bodies, mark cells, reserved u32
+MAX_SNAPSHOT_BODIES = 1024
+MAX_SNAPSHOT_CELLS = 1 << 20
 
 
 def _utf8(s: str) -> bytes:
@@ -328,6 +334,17 @@ def _enc_task(m: TaskState) -> Encoded:
         depth = m.insertion_depth
     mask = np.packbits(np.array(m.ink_erased, dtype=bool), bitorder="little").tobytes() if m.ink_erased else b""
     return flags, m.stamp, _TASK.pack(len(m.ink_erased), len(task), 0, 0, erased, depth) + task + mask
+
+
+def _enc_snapshot(m: SceneSnapshot) -> Encoded:
+    if len(m.joints) > MAX_DOF or len(m.bodies) > MAX_SNAPSHOT_BODIES or len(m.erased) > MAX_SNAPSHOT_CELLS:
+        raise ValidationError(
+            f"SceneSnapshot: at most {MAX_DOF} joints, {MAX_SNAPSHOT_BODIES} bodies and {MAX_SNAPSHOT_CELLS} "
+            f"mark cells on the wire, got {len(m.joints)}, {len(m.bodies)} and {len(m.erased)}"
+        )
+    head = _SNAPSHOT.pack(m.seed, len(m.joints), len(m.bodies), len(m.erased), 0)
+    mask = np.packbits(m.erased, bitorder="little").tobytes()
+    return 0, m.stamp, head + _pack(m.joints) + _pack(m.bodies) + mask
 
 
 # --------------------------------------------------------------------------- building messages from floats
@@ -728,6 +745,26 @@ def _dec_task(r: _Reader, flags: int, stamp: float) -> TaskState:
     )
 
 
+def _dec_snapshot(r: _Reader, flags: int, stamp: float) -> SceneSnapshot:
+    seed, joints, bodies, cells, reserved = r.unpack(_SNAPSHOT, "SceneSnapshot header")
+    if reserved != 0:
+        raise DecodeError("invalid", "SceneSnapshot: reserved fields must be 0")
+    if not 0 < joints <= MAX_DOF or bodies > MAX_SNAPSHOT_BODIES or cells > MAX_SNAPSHOT_CELLS:
+        raise DecodeError(
+            "invalid",
+            f"SceneSnapshot: 1..{MAX_DOF} joints, <= {MAX_SNAPSHOT_BODIES} bodies, <= {MAX_SNAPSHOT_CELLS} cells; "
+            f"got {joints}, {bodies}, {cells}",
+        )
+    q = r.f64(joints, "SceneSnapshot joints")
+    poses = r.f64(7 * bodies, "SceneSnapshot bodies").reshape(bodies, 7)
+    packed = r.u8s((cells + 7) // 8, "SceneSnapshot erased mask")
+    r.finish("SceneSnapshot")
+    bits = np.unpackbits(packed, bitorder="little")
+    if bits[cells:].any():
+        raise DecodeError("invalid", "SceneSnapshot: padding bits of the erased mask must be 0")
+    return SceneSnapshot(stamp, seed, q, poses, bits[:cells].astype(bool))
+
+
 # --------------------------------------------------------------------------- registry
 
 _Enc = Callable[[Any], Encoded]
@@ -749,6 +786,7 @@ _BY_TYPE: dict[type, tuple[TypeId, _Enc]] = {
     EpisodeEvent: (TypeId.EPISODE_EVENT, _enc_episode),
     CommandClaim: (TypeId.COMMAND_CLAIM, _enc_claim),
     TaskState: (TypeId.TASK_STATE, _enc_task),
+    SceneSnapshot: (TypeId.SCENE_SNAPSHOT, _enc_snapshot),
 }
 
 # type id -> (class, decoder, allowed flag bits)
@@ -768,6 +806,7 @@ _BY_ID: dict[int, tuple[type, _Dec, int]] = {
     TypeId.EPISODE_EVENT: (EpisodeEvent, _dec_episode, 0),
     TypeId.COMMAND_CLAIM: (CommandClaim, _dec_claim, 0),
     TypeId.TASK_STATE: (TaskState, _dec_task, TASK_SUCCESS | TASK_INK | TASK_PLUG | TASK_INSERTED),
+    TypeId.SCENE_SNAPSHOT: (SceneSnapshot, _dec_snapshot, 0),
 }
 
 MESSAGE_TYPES: tuple[type, ...] = tuple(_BY_TYPE)

@@ -74,6 +74,11 @@ def camera(robot: str, name: str) -> str:
     return _key(robot, "camera", validate_name(name, "camera name"))
 
 
+def snapshot(robot: str) -> str:
+    """`SceneSnapshot`: the simulated scene at each camera instant, for camera nodes to render."""
+    return _key(robot, "snapshot")
+
+
 def cameras_all(robot: str) -> str:
     """Wildcard over every camera of `robot` (for subscribers only)."""
     return _key(robot, "camera", "*")
@@ -161,6 +166,7 @@ CHANNELS: dict[str, Channel] = {
     "diagnostics": Channel("diagnostics", "ControllerDiagnostics", QoS("drop", "data")),
     "teleop": Channel("teleop", "TeleopSample", QoS("drop", "interactive_high", express=True)),
     "task": Channel("task", "TaskState", QoS("drop", "data_low")),
+    "snapshot": Channel("snapshot", "SceneSnapshot", QoS("drop", "data_high", express=True)),
 }
 
 

@@ -23,7 +23,7 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 from impact_hal.transport import keys
-from impact_hal.transport.codec import Header, decode_with_header, encode, type_id_of
+from impact_hal.transport.codec import Header, decode_with_header, encode, read_header, type_id_of
 from impact_hal.transport.errors import DecodeError, TransportError
 from impact_hal.transport.keys import QoS, channel_for, validate_name
 from impact_hal.transport.messages import Health, Status
@@ -214,19 +214,28 @@ class TypedSubscriber(Generic[T]):
         callback: Callable[..., Any],
         stats: KeyStats,
         with_header: bool,
+        headers_only: bool = False,
     ) -> None:
         self.key = key
         self.message_type = message_type
         self.stats = stats
         self._callback = callback
         self._with_header = with_header
+        self._headers_only = headers_only
+        self._type_id = int(type_id_of(message_type))
         self._sub: zenoh.Subscriber[Any] | None = None
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh callback (runs on a Zenoh thread): decode, count, dispatch. Never raises."""
         try:
             data = sample.payload.to_bytes()
-            header, msg = decode_with_header(data, self.message_type)
+            if self._headers_only:
+                header = read_header(data)
+                if header.type_id != self._type_id:
+                    raise DecodeError("type", f"expected {self.message_type.__name__}, got type id {header.type_id}")
+                msg: Any = str(sample.key_expr)
+            else:
+                header, msg = decode_with_header(data, self.message_type)
         except DecodeError as exc:
             n = self.stats.drop(exc.reason)
             if n == 1 or n % 1000 == 0:
@@ -373,6 +382,19 @@ class Node:
         with self._lock:
             self._subscribers.append(typed)
         return typed
+
+    def subscribe_headers(self, key: str, message_type: type[Any], callback: Callable[[str, Header], Any]) -> None:
+        """Call ``callback(key, header)`` for every `message_type` message on `key` (a wildcard
+        allowed), reading and checking only its header: to follow a stream's stamps (a camera's
+        frames) without decoding the payload. Counted under ``stats(key)`` as `subscribe` does."""
+        type_id_of(message_type)
+        typed = TypedSubscriber(key, message_type, callback, self.stats(key), True, headers_only=True)
+        try:
+            typed._sub = self.session.declare_subscriber(key, typed.on_sample)
+        except Exception as exc:
+            raise TransportError(f"cannot declare a subscriber on {key!r}: {exc}") from exc
+        with self._lock:
+            self._subscribers.append(typed)
 
     def latest(self, key: str, message_type: type[T], *, watchdog: Watchdog | None = None) -> Latest[T]:
         """Subscribe and keep only the newest message (feeding `watchdog` on each one)."""
