@@ -438,19 +438,20 @@ class TargetLatency:
       two machines differ); a header without ``sent_ns`` (0) is left out;
     - ``received_to_taken``: decoded -> taken by the loop (`picked_at`, the loop's pick);
     - ``taken_to_torque``: taken -> the tick's torque written (restamp, compute, write);
+    - ``publish_to_taken``: sent -> taken by the loop (the transport, as the loop sees it);
     - ``publish_to_torque``: the whole way.
 
     Each keeps its last `capacity` samples in a `TickTimer` ring (no allocation per target);
     `summary` gives p50 / p99 / max in microseconds and the count."""
 
-    SPLITS = ("publish_to_received", "received_to_taken", "taken_to_torque", "publish_to_torque")
+    SPLITS = ("publish_to_received", "received_to_taken", "taken_to_torque", "publish_to_taken", "publish_to_torque")
 
     def __init__(self, picked_at: Callable[[], float], capacity: int = 1 << 14) -> None:
         from impact_hal.control.loop import TickTimer  # lazy: the control package loads its kernel
 
         self._picked_at = picked_at
         self.timers: dict[str, TickTimer] = {name: TickTimer(capacity) for name in self.SPLITS}
-        self._sent, self._recv, self._taken, self._total = (self.timers[n] for n in self.SPLITS)
+        self._sent, self._recv, self._taken, self._transport, self._total = (self.timers[n] for n in self.SPLITS)
 
     def __call__(self, arrival: Arrival) -> None:
         done = time.monotonic_ns()
@@ -459,6 +460,7 @@ class TargetLatency:
         sent = arrival.header.sent_ns
         if sent:
             self._sent.record(decoded - sent)
+            self._transport.record(taken - sent)
             self._total.record(done - sent)
         self._recv.record(taken - decoded)
         self._taken.record(done - taken)
