@@ -197,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     from impact_hal.monitor.view import add_view_parser  # light: rerun is imported when the command runs
 
     add_view_parser(sub)
+    from impact_hal.nodes.teleop_vr import add_teleop_parser  # light: the node starts when the command runs
+
+    add_teleop_parser(sub)
 
     p = sub.add_parser("demo", help="run the main demo", description=cmd_demo.__doc__)
     p.add_argument("--config", default=str(REPO_ROOT / "configs" / "mujoco_wipe.toml"), help="TOML config")

@@ -546,6 +546,20 @@ def test_vr_stream_goes_stale() -> None:
         assert not dev.ingest("{}") and dev.stats.dropped == 1
 
 
+def test_vr_stream_held_button_reads_held_between_messages() -> None:
+    """A held A (retain) reads held on every read, not released and pressed again: the mapper
+    ends an episode on each press edge, so that would end several episodes for one press."""
+    pytest.importorskip("websockets")
+    dev = VRStreamTeleop(port=0, max_age=None)
+    with dev:
+        assert dev.ingest(msg(retain=True))
+        assert [dev.read().retain for _ in range(3)] == [True, True, True]  # polled faster than sent
+        assert dev.ingest(msg(stamp=1.5, retain=True))
+        assert dev.read().retain
+        assert dev.ingest(msg(stamp=1.75))
+        assert not dev.read().retain  # released
+
+
 def test_vr_stream_port_in_use_is_a_clear_error() -> None:
     pytest.importorskip("websockets")
     with VRStreamTeleop(port=0) as first, pytest.raises(DeviceNotFoundError, match="cannot listen"):

@@ -233,7 +233,10 @@ class VRStreamTeleop(TeleopDevice):
             sample = self._latest
             if sample is None:
                 return None
-            retain, discard = self._latched_retain, self._latched_discard
+            # a press shorter than a poll is latched until read; a held button reads held on every
+            # read (clearing the latch alone would read it released, then pressed again)
+            retain = self._latched_retain or sample.retain
+            discard = self._latched_discard or sample.discard
             self._latched_retain = self._latched_discard = False
             stale = self.max_age is not None and self._clock() - self._received_at > self.max_age
         clutch = sample.clutch and not stale
