@@ -297,6 +297,7 @@ def record(
             images = source.collect(f.ticket) if f.ticket is not None else {}
             rec.add(f.arm, f.gripper, f.wrench, images, f.target, f.k_st, active=f.active)
         drawing.clear()
+
     bar = _progress(episodes, f"record {task}/{controller_law}", progress)
     shown = _EpisodeProgress(bar, episode_s)
 
