@@ -422,6 +422,24 @@ class TeleopNode(Node):
 # ---------------------------------------------------------------------------- command line
 
 
+def add_episode_arguments(p: argparse.ArgumentParser) -> None:
+    """``--episode N`` | ``--dataset DIR``: where an operator node's episode numbering starts."""
+    first = p.add_mutually_exclusive_group()
+    first.add_argument(
+        "--episode", type=int, default=None, help="index of the first episode (default: a recorder's count, or 0)"
+    )
+    first.add_argument(
+        "--dataset", default=None, help="continue the episode numbering of this LeRobot dataset (its total_episodes)"
+    )
+
+
+def first_episode(args: argparse.Namespace) -> int | None:
+    """The first episode's index from `add_episode_arguments`' options (None: ask the recorder)."""
+    if args.episode is not None and args.episode < 0:
+        raise ConfigError(f"--episode must be >= 0, got {args.episode}")
+    return dataset_episodes(args.dataset) if args.dataset is not None else args.episode
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = node_parser("teleop", __doc__)
     p.epilog = "keys of the person's devices:\n\n" + keys_help()
@@ -438,13 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=None, help="scene and operator seed (default: the config's)")
     p.add_argument("--max-seconds", type=float, default=0.0, help="end the episode after this backend time (0: never)")
-    first = p.add_mutually_exclusive_group()
-    first.add_argument(
-        "--episode", type=int, default=None, help="index of the first episode (default: a recorder's count, or 0)"
-    )
-    first.add_argument(
-        "--dataset", default=None, help="continue the episode numbering of this LeRobot dataset (its total_episodes)"
-    )
+    add_episode_arguments(p)
     p.add_argument(
         "--screen",
         choices=("auto", "off"),
@@ -456,9 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _build(args: argparse.Namespace, config: ImpactConfig) -> TeleopNode:
     seed = args.seed if args.seed is not None else int(config.backend.options.get("seed", 0))
-    if args.episode is not None and args.episode < 0:
-        raise ConfigError(f"--episode must be >= 0, got {args.episode}")
-    episode = dataset_episodes(args.dataset) if args.dataset is not None else args.episode
+    episode = first_episode(args)
     operator = make_operator(args.operator, config, args.rate, seed)
     return TeleopNode(
         operator,

@@ -408,6 +408,7 @@ class VRTeleop:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``impact teleop vr`` (the teleop node's, and the page's)."""
     from impact_hal.nodes.common import add_common_arguments
+    from impact_hal.nodes.teleop import add_episode_arguments
 
     add_common_arguments(p, name="teleop", config_required=False)
     p.add_argument("--host", default="127.0.0.1", help="interface to serve on (default loopback; 0.0.0.0: the LAN)")
@@ -432,13 +433,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="force gauge band on |F_ext|, N (default: the task operator's gauge band, 12 36)",
     )
-    first = p.add_mutually_exclusive_group()
-    first.add_argument(
-        "--episode", type=int, default=None, help="index of the first episode (default: a recorder's count, or 0)"
-    )
-    first.add_argument(
-        "--dataset", default=None, help="continue the episode numbering of this LeRobot dataset (its total_episodes)"
-    )
+    add_episode_arguments(p)
     p.add_argument(
         "--screen", choices=("auto", "off"), default="auto", help="the teleop screen in this terminal (default auto)"
     )
@@ -488,8 +483,6 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError(f"--jpeg-quality must be in [1, 95], got {args.jpeg_quality}")
     if args.camera:
         validate_name(args.camera, "--camera")
-    if args.episode is not None and args.episode < 0:
-        raise ConfigError(f"--episode must be >= 0, got {args.episode}")
     if args.token == "" and not _is_loopback(args.host):
         raise ConfigError("--token '' (no token) is allowed only on a loopback --host: anyone on the LAN could drive")
 
@@ -498,13 +491,13 @@ def build(args: argparse.Namespace, config: ImpactConfig, certificate: Certifica
     """The device, the teleop node over it and the page feed, from the command's options."""
     from impact_hal.nodes.common import node_transport
     from impact_hal.nodes.operators import ClutchOperator
-    from impact_hal.nodes.teleop import TeleopNode, dataset_episodes
+    from impact_hal.nodes.teleop import TeleopNode, first_episode
     from impact_hal.teleop.clutch import ClutchMapper
     from impact_hal.transport.node import Node
 
     _check(args)
     band = _band(args)
-    episode = dataset_episodes(args.dataset) if args.dataset is not None else args.episode
+    episode = first_episode(args)
     hosts = [args.host]
     if args.host in ("0.0.0.0", "::"):
         hosts.append(lan_address() or "")

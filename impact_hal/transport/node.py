@@ -373,28 +373,23 @@ class Node:
         """Call ``callback(msg)`` (or ``callback(msg, header)``) for every valid `message_type`
         on `key`; anything else is dropped and counted under ``stats(key)``. The callback runs
         on a Zenoh thread: keep it short (store, enqueue) and thread-safe."""
-        type_id_of(message_type)
-        typed = TypedSubscriber(key, message_type, callback, self.stats(key), with_header)
-        try:
-            typed._sub = self.session.declare_subscriber(key, typed.on_sample)
-        except Exception as exc:
-            raise TransportError(f"cannot declare a subscriber on {key!r}: {exc}") from exc
-        with self._lock:
-            self._subscribers.append(typed)
-        return typed
+        return self._declare(TypedSubscriber(key, message_type, callback, self.stats(key), with_header))
 
     def subscribe_headers(self, key: str, message_type: type[Any], callback: Callable[[str, Header], Any]) -> None:
         """Call ``callback(key, header)`` for every `message_type` message on `key` (a wildcard
         allowed), reading and checking only its header: to follow a stream's stamps (a camera's
         frames) without decoding the payload. Counted under ``stats(key)`` as `subscribe` does."""
-        type_id_of(message_type)
-        typed = TypedSubscriber(key, message_type, callback, self.stats(key), True, headers_only=True)
+        self._declare(TypedSubscriber(key, message_type, callback, self.stats(key), True, headers_only=True))
+
+    def _declare(self, typed: TypedSubscriber[T]) -> TypedSubscriber[T]:
+        """Declare `typed`'s Zenoh subscriber (its constructor checked the message type)."""
         try:
-            typed._sub = self.session.declare_subscriber(key, typed.on_sample)
+            typed._sub = self.session.declare_subscriber(typed.key, typed.on_sample)
         except Exception as exc:
-            raise TransportError(f"cannot declare a subscriber on {key!r}: {exc}") from exc
+            raise TransportError(f"cannot declare a subscriber on {typed.key!r}: {exc}") from exc
         with self._lock:
             self._subscribers.append(typed)
+        return typed
 
     def latest(self, key: str, message_type: type[T], *, watchdog: Watchdog | None = None) -> Latest[T]:
         """Subscribe and keep only the newest message (feeding `watchdog` on each one)."""
