@@ -11,8 +11,8 @@ same-run references they are compared with.
   by the loop), frames sent, snapshots dropped by the camera node, the state loss. Beside them,
   in the same run, ``impact bench control``'s in-loop tick p99 (``bench/control.py``: the same
   controller with nothing else in its process), and the ratio.
-- ``record``: ``impact record`` of one wipe episode (``--record-seconds`` of backend time, two
-  240x320 cameras, 50 fps), with the cameras drawn in this process (``render_workers`` 0, the
+- ``record``: ``impact record`` of one wipe episode (the whole episode, ~26 s of backend time, or
+  ``--record-seconds``; two 240x320 cameras, 50 fps), with the cameras drawn in this process (``render_workers`` 0, the
   reference) and in 1 and 2 render worker processes; the real-time factor of each.
 
 Every figure is measured here and now; nothing is typed in.
@@ -38,7 +38,9 @@ WIPE = REPO / "configs" / "mujoco_wipe.toml"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="backend seconds of each graph run (default 60)")
     parser.add_argument("--fps", type=float, default=30.0, help="frames per second per camera (default 30)")
-    parser.add_argument("--record-seconds", type=float, default=20.0, help="backend seconds recorded (default 20)")
+    parser.add_argument(
+        "--record-seconds", type=float, default=0.0, help="backend seconds recorded (default 0: the whole episode)"
+    )
     parser.add_argument("--skip-graph", action="store_true", help="leave out the realtime graph runs")
     parser.add_argument("--skip-record", action="store_true", help="leave out the impact record runs")
 
@@ -139,7 +141,7 @@ def _run_record(workers: int, seconds: float, tmp: Path) -> dict[str, Any]:
         "adaptive",
         1,
         out=tmp / f"record_{workers}",
-        max_seconds=seconds,
+        max_seconds=seconds or None,
         progress=False,
         telemetry=False,
         render_workers=workers,

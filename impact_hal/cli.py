@@ -231,8 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--render-workers",
         type=int,
-        default=1,
-        help="processes that draw the cameras while the physics steps on (0: draw in this process)",
+        default=2,
+        help="processes that draw the cameras while the physics steps on, the cameras dealt out over them "
+        "(default 2; 0: draw in this process)",
     )
     p.set_defaults(func=cmd_record)
     return parser

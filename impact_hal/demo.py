@@ -142,7 +142,7 @@ class PlanFollower:
 
 
 def run_demo(
-    robot: Robot, config_path: Path, seconds: float | None, out: Path, render_workers: int = 1
+    robot: Robot, config_path: Path, seconds: float | None, out: Path, render_workers: int = 2
 ) -> dict[str, float | str]:
     """Run the scripted wipe on a connected robot and log it to `out`; returns a summary. The
     cameras are drawn in `render_workers` processes where the backend allows (0: here)."""

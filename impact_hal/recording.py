@@ -228,7 +228,7 @@ def record(
     writer_options: Mapping[str, Any] | None = None,
     registry: Mapping[str, Any] | None = None,
     telemetry: bool = True,
-    render_workers: int = 1,
+    render_workers: int = 2,
 ) -> RecordSummary:
     """Record `episodes` scripted demonstrations of `task` (seeds ``seed0, seed0 + 1, ...``) to a
     LeRobot dataset at `out`; an episode is kept when the operator retains it and it succeeded.
