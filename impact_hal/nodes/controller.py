@@ -10,7 +10,9 @@
 - publishes ``state`` (`RobotObservation`, every `state_rate` Hz of the backend clock, 250 by
   default, up to every tick), ``diagnostics`` (`ControllerDiagnostics`: K_c, k_st, F_c, pose
   error, target age, fault bits; `diagnostics_rate` Hz and at once whenever holding starts or
-  ends), ``camera/<name>`` (`CameraFrame`, `camera_fps`, cameras staggered), ``health`` and,
+  ends), the cameras (``--cameras inline``: ``camera/<name>``, `CameraFrame`, `camera_fps`,
+  cameras staggered; ``--cameras snapshot``, simulation only: ``snapshot``, a `SceneSnapshot`
+  per camera instant, which camera nodes render), ``health`` and,
   in simulation where a task runs in the scene, ``task`` (`TaskState`: erased fraction and ink,
   plug insertion, the task's success check; `task_rate` Hz of backend time, 10 by
   default, and once more at stop; a real robot publishes none).
@@ -19,10 +21,13 @@ The loop never waits on Zenoh. A tick is ``read -> newest target -> compute -> w
 realtime the target is taken after the read, so one that arrives while the loop sleeps or
 `read` blocks is in the next torque); then, off that critical section, the tick's state and
 diagnostics are encoded and put with congestion DROP from the loop thread (tens of
-microseconds), and any due garbage collection runs (`LoopTuning`). Camera frames are rendered
-between ticks (a simulator can only render its own state, on its thread) and handed to a worker
-thread that encodes and sends them; the subscriber only decodes and stores the newest target
-(`TargetInbox`: one reference swap).
+microseconds), and any due garbage collection runs (`LoopTuning`). With ``--cameras inline``
+camera frames are rendered between ticks (a simulator can only render its own state, on its
+thread) and handed to a worker thread that encodes and sends them; with ``--cameras snapshot``
+the loop thread only takes the scene snapshot (20-40 us) and the camera node renders it in its
+own process (docs/processes.md, "camera"; in lockstep a boundary waits for the frames of the
+earlier snapshots). The subscriber only decodes and stores the newest target (`TargetInbox`:
+one reference swap).
 
 Watchdog: a target is restamped with its arrival time in the backend clock (realtime: now
 minus the time it waited; lockstep: the period's start), and the controller's own
