@@ -202,3 +202,20 @@ def test_a_policy_rolls_out_under_the_learned_law(tmp_path: Path) -> None:
         "eval", "--task", "wipe", "--controller", "low", "high", "--policy", str(ck), "--out", str(tmp_path / "x")
     )
     assert bad.returncode == 2 and "exactly one" in bad.stderr and not (tmp_path / "x").exists()
+
+
+def test_eval_device_is_checked_before_anything_runs(tmp_path: Path) -> None:
+    """--device places an in-process policy; anything else is one line, before a worker starts."""
+    from impact_hal.errors import ConfigError
+    from impact_hal.eval.runner import EvalSpec, is_device
+
+    assert all(is_device(d) for d in ("cpu", "auto", "cuda", "cuda:1"))
+    assert not any(is_device(d) for d in ("tpu", "cuda:", "cuda:x", "CPU", ""))
+    base = {"task": "wipe", "controllers": ("adaptive",), "episodes": 1, "seed": 0, "workers": 1, "out": tmp_path}
+    for extra, why in (
+        ({"device": "tpu"}, "--device 'tpu'; valid: cpu, auto, cuda, cuda:N"),
+        ({"device": "cuda"}, "--device places a policy: give --policy"),
+    ):
+        with pytest.raises(ConfigError, match=why):
+            EvalSpec(**base, **extra).check()
+    EvalSpec(**base, device="cpu").check()

@@ -35,7 +35,7 @@ def test_shipped_presets_load_and_paper_matches_the_paper() -> None:
     assert paper.record.episodes == {"wipe": 40, "plug": 80}  # Sec. IV
     assert paper.record.camera_size == (480, 640)  # Sec. III-D
     assert paper.train.steps == 300_000 and paper.train.act_preset == "paper"  # System Parameters
-    assert paper.eval.episodes == 25 and paper.train.device == "auto"
+    assert paper.eval.episodes == 25 and paper.train.device == "auto" and paper.eval.device == "auto"
     cpu = load_preset("cpu")
     assert cpu.run.tasks == ("wipe", "plug") and cpu.run.conditions == ("low", "high", "adaptive")
 
@@ -55,6 +55,8 @@ def test_shipped_presets_load_and_paper_matches_the_paper() -> None:
         ("[run]\nconditions = ['low', 'medium']\n", "valid: distinct ones of ['low', 'high', 'adaptive']"),
         ("[eval]\nmax_seconds = { wipe = -1 }\n", "[eval].max_seconds.wipe"),
         ("[train]\nval_fraction = 0.0\n", "[train].val_fraction"),
+        ("[eval]\ndevice = 'tpu'\n", "[eval].device: 'tpu'; valid: auto, cpu, cuda, cuda:N"),
+        ("[train]\ndevice = 'cuda:x'\n", "[train].device: 'cuda:x'"),
         ("[train\n", "cannot read it"),
     ],
 )

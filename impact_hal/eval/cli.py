@@ -30,6 +30,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         operator=args.operator,
         policy=args.policy,
         graph=args.graph,
+        device=args.device,
     )
     spec.check()  # bad input: one line (ConfigError), before anything is written
     with _native_stdout_to_stderr():
@@ -71,6 +72,12 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
         action="store_true",
         help="with --policy: run it as the policy node over Zenoh (its own process per episode, lockstep on "
         "loopback) instead of in-process; the same seed gives the same result (docs/eval.md)",
+    )
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="with --policy, in-process: where the policy runs, cpu (default), auto (CUDA when present), cuda, "
+        "cuda:N; each worker loads it there",
     )
     p.add_argument("--episodes", type=int, default=25, help="episodes per controller (default 25, as the paper)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed + 1, ...)")

@@ -123,6 +123,7 @@ class EvalSpec:
     operator: str = "scripted"
     policy: str | None = None
     graph: bool = False  # the policy as the policy node over Zenoh (graph.py), not in-process
+    device: str = "cpu"  # where an in-process policy runs: cpu, auto (CUDA when present), cuda, cuda:N
 
     def check(self) -> None:
         """Raise `ConfigError` (one line) on bad input; writes nothing."""
@@ -140,6 +141,12 @@ class EvalSpec:
             raise ConfigError(f"controller listed twice: {list(self.controllers)}")
         if self.graph and self.policy is None:
             raise ConfigError("--graph runs the policy as the policy node over Zenoh: give --policy CKPT")
+        if not is_device(self.device):
+            raise ConfigError(f"--device {self.device!r}; valid: {', '.join(DEVICES)}, cuda:N")
+        if self.device != "cpu" and self.policy is None:
+            raise ConfigError("--device places a policy: give --policy CKPT (the scripted operator needs no device)")
+        if self.graph and self.device != "cpu":
+            raise ConfigError("--device applies to the in-process policy; with --graph the policy node runs on the CPU")
         if self.graph and importlib.util.find_spec("zenoh") is None:
             raise ConfigError("--graph needs eclipse-zenoh: pip install 'impact_hal[transport]'")
         if self.policy is not None:
@@ -232,6 +239,14 @@ def episode_log_path(out: Path, controller: str, seed: int) -> Path:
 _WORKER: dict[str, Any] = {}
 
 
+DEVICES = ("cpu", "auto", "cuda")
+
+
+def is_device(device: str) -> bool:
+    """Whether `device` names a place for a policy: cpu, auto, cuda or cuda:N."""
+    return device in DEVICES or (device.startswith("cuda:") and device[5:].isdigit())
+
+
 def _worker_init(
     cfg: Any,
     task: str,
@@ -239,11 +254,13 @@ def _worker_init(
     graph: bool = False,
     cfg_path: str | None = None,
     out: str | None = None,
+    device: str = "cpu",
 ) -> None:
     """Build and connect this worker's simulator once (with the cameras a policy needs, at its
-    image size, when one is given; in-process, a policy is loaded once per worker, on the CPU,
-    one thread; with `graph` each episode's policy node loads it). Native libraries print to
-    fd 1: send it to stderr, so the parent's stdout carries only its own output (one JSON object)."""
+    image size, when one is given; in-process, a policy is loaded once per worker on `device`
+    (``auto``: CUDA when present), one CPU thread; with `graph` each episode's policy node loads
+    it). Native libraries print to fd 1: send it to stderr, so the parent's stdout carries only
+    its own output (one JSON object)."""
     os.dup2(2, 1)
     from impact_hal.config import create_robot
 
@@ -268,7 +285,8 @@ def _worker_init(
 
             torch.set_num_threads(1)  # one worker per core
             k = {"k_min": cfg.controller.k_min, "k_max": cfg.controller.k_max}
-            run = functools.partial(run_policy_episode, policy=ImpACTPolicy.load(policy, device="cpu", **k))
+            where = None if device == "auto" else device
+            run = functools.partial(run_policy_episode, policy=ImpACTPolicy.load(policy, device=where, **k))
         h, w = act.image_size
         cfg = dataclasses.replace(cfg, cameras=tuple(CameraSpec(n, h, w) for n in act.camera_names))
     robot = create_robot(cfg)
@@ -408,7 +426,7 @@ def run_eval(
     t0 = time.perf_counter()
     ctx = mp.get_context("spawn")
     policy = str(resolve_checkpoint(spec.policy)) if spec.policy is not None else None
-    init = (cfg, spec.task, policy, spec.graph, str(cfg_path.resolve()), str(out.resolve()))
+    init = (cfg, spec.task, policy, spec.graph, str(cfg_path.resolve()), str(out.resolve()), spec.device)
     with ctx.Pool(workers, initializer=_worker_init, initargs=init) as pool:
         for done, r in enumerate(pool.imap_unordered(_run_job, jobs), start=1):
             if r["path"] is not None:

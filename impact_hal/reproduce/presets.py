@@ -78,6 +78,7 @@ class EvalSection:
     seed: int = 1000
     workers: int = 2
     max_seconds: dict[str, float] = field(default_factory=dict)  # per task; absent: the task's own budget
+    device: str = "cpu"  # where the rollouts' policy runs (impact eval --device): cpu, auto, cuda, cuda:N
 
     def episode_seconds(self, task: str) -> float | None:
         """The sim-time cap of one `task` episode (None: the task's own)."""
@@ -225,8 +226,11 @@ def _validate(p: Preset) -> None:
         raise ConfigError(
             f"{w} [train].val_fraction: must be in (0, 1) (held-out episodes), got {p.train.val_fraction}"
         )
-    if p.train.device not in ("auto", "cpu", "cuda") and not p.train.device.startswith("cuda:"):
-        raise ConfigError(f"{w} [train].device: {p.train.device!r}; valid: auto, cpu, cuda, cuda:N")
+    from impact_hal.eval.runner import is_device
+
+    for section, device in (("train", p.train.device), ("eval", p.eval.device)):
+        if not is_device(device):
+            raise ConfigError(f"{w} [{section}].device: {device!r}; valid: auto, cpu, cuda, cuda:N")
     if p.train.num_threads < 0:
         raise ConfigError(f"{w} [train].num_threads: must be >= 0, got {p.train.num_threads}")
     try:  # the model config must construct (unknown ACTConfig keys list the valid ones)

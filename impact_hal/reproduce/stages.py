@@ -392,6 +392,7 @@ def _policy_eval(r: Reproduction, unit: Unit, log: TextIO) -> dict[str, Any]:
         out=_fresh(r.policy_eval_dir(task, cond)),
         max_seconds=e.episode_seconds(unit.task),
         policy=str(checkpoint),
+        device=e.device,
     )
     summary = _eval_summary(run_eval(spec, log=log))
     a = summary["conditions"][cond]
