@@ -150,6 +150,22 @@ def test_twist_estimate_follows_the_hand() -> None:
     assert np.all(off.update(sample(dev(0.002), t=0.02), TCP).target.twist.vector() == 0.0)
 
 
+def test_a_burst_of_samples_never_sends_a_twist_the_controller_rejects() -> None:
+    """Two samples 1 ms apart, 2 cm and 0.1 rad between them (a burst on a loaded machine):
+    the finite difference says 20 m/s and 100 rad/s; the mapper sends at most its caps, along
+    the motion, below the controller's hard limits (0.9 m/s, 2.5 rad/s)."""
+    m = ClutchMapper(ClutchConfig(twist_smoothing=0.0))
+    m.update(sample(dev(), t=0.0), TCP)
+    out = m.update(sample(dev(0.02, rot=geometry.so3_exp(np.array([0.0, 0.0, 0.1]))), t=0.001), TCP)
+    lin, ang = out.target.twist.linear, out.target.twist.angular
+    assert np.linalg.norm(lin) == pytest.approx(0.8) and np.linalg.norm(ang) == pytest.approx(2.0)
+    assert lin[0] > 0.0 and abs(lin[1]) < 1e-9  # the direction of the motion is kept
+    slow = m.update(sample(dev(0.022, rot=geometry.so3_exp(np.array([0.0, 0.0, 0.1]))), t=0.021), TCP)
+    np.testing.assert_allclose(slow.target.twist.linear, [0.1, 0.0, 0.0], atol=1e-9)  # below the cap: as is
+    with pytest.raises(ValueError, match="max_twist_linear"):
+        ClutchConfig(max_twist_linear=0.0)
+
+
 def test_a_tracking_glitch_is_rate_limited() -> None:
     m = ClutchMapper(ClutchConfig(max_step=0.02))
     m.update(sample(dev()), TCP)

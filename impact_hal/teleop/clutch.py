@@ -75,7 +75,11 @@ class ClutchConfig:
     then shows as a slow catch-up, never as a jump the controller would reject).
     `gripper_deadband` suppresses new gripper commands for width changes below it (m), so
     trigger noise does not flood the gripper. `twist_smoothing` in [0, 1) is the weight of
-    the previous twist estimate (exponential smoothing of the finite difference).
+    the previous twist estimate (exponential smoothing of the finite difference);
+    `max_twist_linear` (m/s) and `max_twist_angular` (rad/s) cap that feed-forward estimate
+    (norm scaled down, direction kept), below the controller's hard twist limits (0.9 m/s,
+    2.5 rad/s, docs/safety.md): two device samples that arrive a millisecond apart (a burst
+    on a loaded machine) would otherwise estimate metres per second and be rejected.
     """
 
     device_to_robot: np.ndarray = field(default_factory=_identity3)
@@ -89,6 +93,8 @@ class ClutchConfig:
     anchor_to_tcp: bool = False
     estimate_twist: bool = True
     twist_smoothing: float = 0.5
+    max_twist_linear: float = 0.8
+    max_twist_angular: float = 2.0
 
     def __post_init__(self) -> None:
         r = np.array(self.device_to_robot, dtype=np.float64)
@@ -96,7 +102,7 @@ class ClutchConfig:
             raise ValueError("device_to_robot must be a 3x3 rotation matrix (orthonormal, det +1)")
         r.setflags(write=False)
         object.__setattr__(self, "device_to_robot", r)
-        for name in ("translation_scale", "max_width", "max_step"):
+        for name in ("translation_scale", "max_width", "max_step", "max_twist_linear", "max_twist_angular"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("rotation_scale", "gripper_speed", "gripper_force", "gripper_deadband"):
@@ -257,4 +263,8 @@ class ClutchMapper:
         self._twist = a * self._twist + (1.0 - a) * raw
         if not math.isfinite(float(self._twist @ self._twist)):
             self._twist = np.zeros(6)
+        for part, cap in ((slice(0, 3), self.config.max_twist_linear), (slice(3, 6), self.config.max_twist_angular)):
+            n = float(np.linalg.norm(self._twist[part]))
+            if n > cap:
+                self._twist[part] *= cap / n
         return Twist(self._twist[:3], self._twist[3:])
