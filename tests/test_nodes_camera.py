@@ -211,3 +211,52 @@ n.close()
     finally:
         sub.undeclare()
         session.close()
+
+
+def _dataset_of_a_lockstep_run(tmp_path: Path) -> tuple[dict[str, np.ndarray], list[str], dict]:
+    from impact_hal.dataset import LeRobotDatasetReader
+    from impact_hal.dataset.features import camera_key
+
+    port = free_port()
+    out = tmp_path / "ds"
+    with node_procs(tmp_path, port) as start:
+        rec = start("recorder", "--config", WIPE, "--out", out, "--task", "wipe")
+        start("camera", "--config", WIPE)
+        ctrl = start(
+            "controller",
+            *("--config", WIPE, "--clock", "lockstep", "--cameras", "snapshot", "--camera-fps", "10"),
+            *("--sim-seconds", "2.0", "--lockstep-timeout", "5"),
+        )
+        tele = start(
+            "teleop", *("--config", WIPE, "--operator", "demo", "--rate", "50", "--lockstep", "--max-seconds", "1.0")
+        )
+        assert tele.proc.wait(120.0) == 0, tele.output()[-3000:]  # RETAIN at 1 s of backend time
+        assert wait_for(lambda: (out / "meta" / "episodes").is_dir(), 30.0), rec.output()[-3000:]
+        assert ctrl.stop() == 0
+        assert rec.stop() == 0, rec.output()[-3000:]
+        summary = ctrl.last_json()
+    with LeRobotDatasetReader(out) as ds:
+        assert ds.num_episodes == 1
+        rows = ds.episode(0)
+        n = len(rows["timestamp"])
+        pixels = [
+            hashlib.sha256(ds.video_frame(0, camera_key(c), i).tobytes()).hexdigest()
+            for c in ("wrist", "back")
+            for i in range(n)
+        ]
+    return rows, pixels, summary
+
+
+def test_lockstep_with_a_camera_node_records_the_same_dataset_every_run(tmp_path: Path) -> None:
+    """The recorder node pairs states, frames, diagnostics and targets by stamp: two lockstep runs
+    with the same seed write the same episode, value for value and pixel for pixel."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    a, pa, sa = _dataset_of_a_lockstep_run(tmp_path / "a")
+    b, pb, _ = _dataset_of_a_lockstep_run(tmp_path / "b")
+    assert sa["camera"]["frame_wait_timeouts"] == 0
+    assert len(a["timestamp"]) >= 40  # ~1 s at 50 fps
+    for key in a:
+        np.testing.assert_array_equal(np.asarray(a[key]), np.asarray(b[key]), err_msg=key)
+    assert pa == pb
+    assert len(set(pa)) > 2  # the images change over the episode

@@ -94,7 +94,8 @@ def test_recorder_node_writes_episodes_that_load(tmp_path: Path) -> None:
         run = _Source(src)
         run(0, EpisodeKind.RETAIN, 10.0)
         run(1, EpisodeKind.DISCARD, 20.0)
-        assert wait_for(lambda: rec.counts["saved"] == 1 and rec.counts["discarded"] == 1, 20.0)
+        # the node's tick (run() calls it every 0.1 s) ends an episode whose end no state reached
+        assert wait_for(lambda: rec.tick() or (rec.counts["saved"] == 1 and rec.counts["discarded"] == 1), 20.0)
         rec.flush()
         assert rec.counts["dropped"] == 0 and rec.counts["failed"] == 0
         assert rec.counters()["recorder.episodes"] == 1  # where a restarted teleop node continues
@@ -106,7 +107,7 @@ def test_recorder_node_writes_episodes_that_load(tmp_path: Path) -> None:
         assert ds.num_episodes == 1
         rows = ds.episode(0)
         n = len(rows["timestamp"])
-        assert 45 <= n <= 50  # the first boundaries wait for every stream to have spoken
+        assert n == 50  # from the START's stamp, every 20 ms, each stream paired by stamp
         assert np.allclose(np.diff(rows["timestamp"]), 0.02, atol=1e-4)
         act = rows[ACTION]
         assert act.shape == (n, 11) and np.allclose(act[:, ACTION_NAMES.index("gripper_command")], 0.03)
@@ -164,7 +165,7 @@ def test_recorder_node_cuts_clutch_pauses_as_impact_record(tmp_path: Path) -> No
     try:
         run = _Source(src)
         run(0, EpisodeKind.RETAIN, 10.0, {60: EpisodeKind.PAUSE, 120: EpisodeKind.RESUME})
-        assert wait_for(lambda: rec.counts["saved"] == 1, 20.0)
+        assert wait_for(lambda: rec.tick() or rec.counts["saved"] == 1, 20.0)  # tick: as run() does
         rec.flush()
         assert rec.counts["failed"] == 0 and rec.counts["dropped"] == 0
         assert 14 <= rec.counts["cut"] <= 16, rec.counts  # 0.30-0.58 s: 15 targets, each held one frame

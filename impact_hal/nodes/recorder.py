@@ -4,10 +4,13 @@
 
 It subscribes to ``state``, ``camera/*``, ``diagnostics`` (the applied ``k_st``), ``target``
 and ``episode``. An ``EpisodeEvent`` START opens an episode; from its first state on, one frame
-is written at every ``1 / fps`` boundary of the state stamps (backend time), sample-and-hold of
-the newest message of each stream at that boundary: the state at (or just before) it, the last
-frame of each camera, the last diagnostics and target. RETAIN saves the episode, DISCARD drops
-it.
+is written at every ``1 / fps`` boundary of the state stamps (backend time), sample-and-hold by
+stamp: the state at (or just before) the boundary, and of each camera, the diagnostics and the
+targets the newest message stamped at or before it. A boundary is written once every stream is
+known there (a message stamped at or after it has arrived: each stream arrives in stamp order),
+so the pairing does not depend on which key's messages Zenoh delivered first, and a lockstep run
+records the same dataset every time (tested); a stream silent for `JOIN_TIMEOUT` wall seconds
+does not stall it (``late``). RETAIN saves the episode, DISCARD drops it.
 
 Clutch pauses are cut as ``impact record`` cuts them (`impact_hal.recording.EpisodeRecorder`):
 PAUSE / RESUME events inside the episode (the teleop node's clutch, docs/wire.md) say when the
@@ -31,6 +34,8 @@ import logging
 import queue
 import sys
 import threading
+import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -55,6 +60,27 @@ __all__ = ["RecorderNode", "main"]
 log = logging.getLogger(__name__)
 
 EPS = 1e-6  # s: a state this close to a boundary is at it
+
+
+HISTORY = 256  # recent messages kept per stream (5 s of 50 Hz diagnostics, 8 s of 30 fps frames)
+JOIN_TIMEOUT = 2.0  # wall s a boundary waits for a stream before it takes what has come
+
+
+def _append(history: deque[Any], msg: Any) -> None:
+    """Add `msg` to a stream's history; a stamp going back (a restarted clock: a new episode)
+    starts the history again, so a frame is never paired with a previous run's messages."""
+    if history and msg.stamp < history[-1].stamp - EPS:
+        history.clear()
+    history.append(msg)
+
+
+def _at(history: deque[Any], stamp: float, *, strict: bool = False) -> Any:
+    """The newest message at or before `stamp`; if every one is later (a stream that started
+    after the state), the oldest kept, or None when `strict`; None if there is none."""
+    for msg in reversed(history):
+        if msg.stamp <= stamp + EPS:
+            return msg
+    return None if strict or not history else history[0]
 
 
 class RecorderNode(Node):
@@ -82,7 +108,7 @@ class RecorderNode(Node):
         ((h, w),) = sizes
         self.shape = (h, w, 3)
         self.fps = int(fps)
-        self.period = None  # no tick: the state callback drives the frames
+        self.period = 0.1  # the callbacks drive the frames; the tick only ends waits nothing else ends
         self.default_task = task
         try:
             self.writer = LeRobotWriter(
@@ -93,11 +119,14 @@ class RecorderNode(Node):
             raise
         self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue(queue_size)
         self._latest_lock = threading.Lock()  # the latest inputs (not Node._lock, which guards the key counters)
-        self._frames: dict[str, CameraFrame] = {}
-        self._diag: ControllerDiagnostics | None = None
-        self._target: ImpedanceTarget | None = None
-        self._grip: float | None = None
-        self._prev: RobotObservation | None = None
+        # recent messages of each stream, in arrival order (each stream arrives in stamp order)
+        self._frames: dict[str, deque[CameraFrame]] = {c: deque(maxlen=HISTORY) for c in self.cams}
+        self._diags: deque[ControllerDiagnostics] = deque(maxlen=HISTORY)
+        self._targets: deque[ImpedanceTarget] = deque(maxlen=HISTORY)
+        self._grips: deque[ImpedanceTarget] = deque(maxlen=HISTORY)  # the targets that command the gripper
+        self._states: deque[RobotObservation] = deque(maxlen=HISTORY)
+        self._due: deque[tuple[float, float]] = deque()  # (boundary, wall s queued), oldest first
+        self._end: tuple[EpisodeKind, float, float] | None = None  # the ending episode: (event, stamp, wall s)
         self._recording = False
         self._task = task
         self._t0: float | None = None
@@ -106,7 +135,16 @@ class RecorderNode(Node):
         self._offset = 0.0  # s of backend time cut out of the episode (clutch pauses)
         self._last_ts: float | None = None  # timestamp of the episode's last kept frame
         self._paused = False
-        self.counts = {"frames": 0, "saved": 0, "discarded": 0, "dropped": 0, "skipped": 0, "failed": 0, "cut": 0}
+        self.counts = {
+            "frames": 0,
+            "saved": 0,
+            "discarded": 0,
+            "dropped": 0,
+            "skipped": 0,
+            "failed": 0,
+            "cut": 0,
+            "late": 0,
+        }
         self._worker = threading.Thread(target=self._work, name=f"{name}-writer", daemon=True)
         self._worker.start()
         self.subscribe(keys.state(robot), RobotObservation, self._on_state)
@@ -119,47 +157,102 @@ class RecorderNode(Node):
 
     def _on_frame(self, frame: CameraFrame) -> None:
         if frame.name in self.cams and frame.rgb.shape == self.shape:
-            self._frames[frame.name] = frame
+            with self._latest_lock:
+                _append(self._frames[frame.name], frame)
+                self._drain()
 
     def _on_diag(self, diag: ControllerDiagnostics) -> None:
-        self._diag = diag
+        with self._latest_lock:
+            _append(self._diags, diag)
+            self._drain()
 
     def _on_target(self, target: ImpedanceTarget) -> None:
-        if target.gripper is not None:
-            self._grip = float(target.gripper.width)
-        self._target = target
+        with self._latest_lock:
+            _append(self._targets, target)
+            if target.gripper is not None:
+                _append(self._grips, target)
+            self._drain()
 
     def _on_event(self, event: EpisodeEvent) -> None:
         with self._latest_lock:
             if event.kind == EpisodeKind.START:
+                if self._end is not None:  # the previous episode's end is still settling: close it now
+                    self._finish(force=True)
                 if self._recording:
                     self._post(self._discard)
-                self._recording, self._t0, self._k = True, None, 0
+                # the frames are on the boundaries of the event's stamp (the state the operator
+                # started at), whichever state arrived first
+                self._recording, self._t0, self._k = True, float(event.stamp), 0
+                self._due.clear()
                 self._clutch, self._offset, self._last_ts, self._paused = [], 0.0, None, False
                 self._task = event.task or self.default_task
             elif event.kind in (EpisodeKind.PAUSE, EpisodeKind.RESUME):
                 if self._recording:
                     bisect.insort(self._clutch, (event.stamp, event.kind == EpisodeKind.RESUME))
-            elif self._recording:
-                self._recording = False
-                self._post(self._save if event.kind == EpisodeKind.RETAIN else self._discard)
+            elif self._recording and self._end is None:
+                # the episode ends at the event's stamp: its boundaries up to there are written once
+                # they are known (the state, frames and target of that step may arrive after the event)
+                self._end = (event.kind, float(event.stamp), time.monotonic())
+                if event.kind == EpisodeKind.RETAIN:
+                    self._drain()
+                else:  # a discarded episode has nothing left to write
+                    self._finish(force=True)
 
     def _on_state(self, obs: RobotObservation) -> None:
         with self._latest_lock:
-            prev, self._prev = self._prev, obs
-            if not self._recording:
+            _append(self._states, obs)
+            if not self._recording or self._t0 is None:
                 return
-            if self._t0 is None:
-                if self._diag is None or self._target is None or any(c not in self._frames for c in self.cams):
-                    return  # wait until every stream has spoken
-                self._t0 = obs.stamp
-            while True:
+            while True:  # every boundary up to this state is due
                 b = self._t0 + self._k / self.fps
                 if obs.stamp < b - EPS:
-                    return
-                held = obs if obs.stamp <= b + EPS or prev is None else prev
-                self._emit(held, b)
+                    break
+                self._due.append((b, time.monotonic()))
                 self._k += 1
+            self._drain()
+
+    def _drain(self, force: bool = False) -> None:
+        """Write the due boundaries, oldest first, once each stream is known at the boundary: a
+        message stamped at or after it has arrived, so the newest one at or before it is final
+        (every stream arrives in stamp order). Then the frame pairs messages by stamp, not by
+        arrival, and a lockstep run records the same dataset every time. A boundary waits at
+        most `JOIN_TIMEOUT` wall s for a stream (a camera node that died), then takes what has
+        come (counted as ``late``); `force` (the episode's end) takes what has come at once
+        (lock held)."""
+        end = self._end
+        while self._due and self._recording:
+            b, queued = self._due[0]
+            if end is not None and b > end[1] + EPS:  # after the episode's end: not part of it
+                self._due.clear()
+                break
+            streams = [self._diags, self._targets, *(self._frames[c] for c in self.cams)]
+            known = all(q and q[-1].stamp >= b - EPS for q in streams)
+            if not known and not force:
+                if time.monotonic() - queued < JOIN_TIMEOUT:
+                    return
+                self.counts["late"] += 1
+            self._due.popleft()
+            self._emit(b)
+        if end is not None:
+            self._finish(force)
+
+    def _finish(self, force: bool) -> None:
+        """Close the ending episode once every boundary up to its end is written: a state at or
+        after the end has arrived (so none is still to come) and none is due; or at once when
+        `force`, or after `JOIN_TIMEOUT` (lock held)."""
+        assert self._end is not None
+        kind, stamp, since = self._end
+        seen = bool(self._states) and self._states[-1].stamp >= stamp - EPS
+        if not force and not (seen and not self._due) and time.monotonic() - since < JOIN_TIMEOUT:
+            return
+        if self._due and self._recording:  # forced or timed out: what is due, with what has come
+            while self._due and self._due[0][0] <= stamp + EPS:
+                b, _ = self._due.popleft()
+                self._emit(b)
+        self._end = None
+        self._due.clear()
+        self._recording = False
+        self._post(self._save if kind == EpisodeKind.RETAIN else self._discard)
 
     def _engaged_at(self, stamp: float) -> bool:
         """The clutch at backend time `stamp`: the last edge at or before it (engaged before any)."""
@@ -170,11 +263,12 @@ class RecorderNode(Node):
             engaged = e
         return engaged
 
-    def _emit(self, obs: RobotObservation, stamp: float) -> None:
-        """Snapshot the held messages at boundary `stamp` and queue the frame, unless the clutch
-        was released when its target was made (lock held)."""
-        target, diag = self._target, self._diag
-        if target is None or diag is None:  # _on_state waits for both before the first frame
+    def _emit(self, stamp: float) -> None:
+        """The messages of each stream at boundary `stamp` (the newest at or before it) make the
+        frame, queued unless the clutch was released when its target was made (lock held)."""
+        obs, target, diag = _at(self._states, stamp), _at(self._targets, stamp), _at(self._diags, stamp)
+        if obs is None or target is None or diag is None or not all(self._frames[c] for c in self.cams):
+            self.counts["skipped"] += 1  # a stream that never spoke in this episode
             return
         if not self._engaged_at(target.stamp):
             self.counts["cut"] += 1
@@ -185,7 +279,8 @@ class RecorderNode(Node):
             self._paused = False
         stamp -= self._offset
         gripper = obs.gripper or GripperState(0.0, 0.0, 0.0, False, obs.stamp)
-        grip = self._grip if self._grip is not None else gripper.width
+        commanded = _at(self._grips, stamp, strict=True)  # the last gripper command by then
+        grip = float(commanded.gripper.width) if commanded is not None else gripper.width
         try:
             frame: dict[str, Any] = {
                 STATE: state_vector(obs.arm, gripper, obs.wrench),
@@ -196,7 +291,7 @@ class RecorderNode(Node):
             self.counts["skipped"] += 1
             return
         for cam in self.cams:
-            frame[camera_key(cam)] = np.asarray(self._frames[cam].rgb)
+            frame[camera_key(cam)] = np.asarray(_at(self._frames[cam], stamp).rgb)  # type: ignore[union-attr]
         self._last_ts = stamp
         task = self._task
         self._post(lambda: self._add(frame, task))
@@ -263,9 +358,19 @@ class RecorderNode(Node):
             "recorded": dict(self.counts),
         }
 
-    def on_stop(self) -> None:
-        """Finish the queue, drop an unfinished episode, finalize the dataset."""
+    def tick(self) -> None:
+        """A boundary or an episode end waiting on a stream that has gone quiet (a controller
+        waiting for its next target) still ends after `JOIN_TIMEOUT`."""
         with self._latest_lock:
+            if self._due or self._end is not None:
+                self._drain()
+
+    def on_stop(self) -> None:
+        """Finish the queue (an ending episode is closed with what has come), drop an unfinished
+        episode, finalize the dataset."""
+        with self._latest_lock:
+            if self._end is not None:
+                self._finish(force=True)
             self._recording = False
         self._jobs.put(None)
         self._worker.join(60.0)
