@@ -62,7 +62,8 @@ log = logging.getLogger(__name__)
 EPS = 1e-6  # s: a state this close to a boundary is at it
 
 
-HISTORY = 256  # recent messages kept per stream (5 s of 50 Hz diagnostics, 8 s of 30 fps frames)
+HISTORY = 256  # recent messages kept per stream (5 s of 50 Hz diagnostics, 1 s of 250 Hz states)
+FRAME_HISTORY = 64  # frames kept per camera: 2 s at 30 fps covers the join's wait (15 MB at 240x320)
 JOIN_TIMEOUT = 2.0  # wall s a boundary waits for a stream before it takes what has come
 
 
@@ -120,7 +121,7 @@ class RecorderNode(Node):
         self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue(queue_size)
         self._latest_lock = threading.Lock()  # the latest inputs (not Node._lock, which guards the key counters)
         # recent messages of each stream, in arrival order (each stream arrives in stamp order)
-        self._frames: dict[str, deque[CameraFrame]] = {c: deque(maxlen=HISTORY) for c in self.cams}
+        self._frames: dict[str, deque[CameraFrame]] = {c: deque(maxlen=FRAME_HISTORY) for c in self.cams}
         self._diags: deque[ControllerDiagnostics] = deque(maxlen=HISTORY)
         self._targets: deque[ImpedanceTarget] = deque(maxlen=HISTORY)
         self._grips: deque[ImpedanceTarget] = deque(maxlen=HISTORY)  # the targets that command the gripper
