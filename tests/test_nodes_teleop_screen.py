@@ -257,8 +257,10 @@ def test_a_stalled_terminal_never_blocks_the_target_loop() -> None:
             worst = max(worst, time.perf_counter() - t0)
             t_next += period
             time.sleep(max(t_next - time.perf_counter(), 0.0))
-        assert stream.writes >= 1  # the drawing thread is stuck in write ...
-        assert worst < 1e-3  # ... and the loop never waited on it
+        assert stream.writes >= 1 and not stream.release.is_set()  # the drawing thread is stuck in write ...
+        # ... and the loop never waited on it: a wait would last the 10 s stall, where a loaded
+        # machine's scheduling costs milliseconds (a bound in ms made this test flaky under load)
+        assert worst < 1.0
     finally:
         stream.release.set()
         tui.close()
