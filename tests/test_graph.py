@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import subprocess
@@ -178,13 +179,13 @@ def test_up_fails_and_stops_everything_when_a_required_node_dies(tmp_path: Path)
     from impact_hal.transport.session import free_port
 
     spec = replace(spec, transport=replace(spec.transport, port=free_port()))
-    out = _Capture()
+    out = io.StringIO()
     t = time.monotonic()
-    code = Graph(spec, status=out, env=node_env()).run()  # type: ignore[arg-type]
-    assert code == 1, out.text
-    assert "required node dies exited with status 3" in out.text
+    code = Graph(spec, status=out, env=node_env()).run()
+    assert code == 1, out.getvalue()
+    assert "required node dies exited with status 3" in out.getvalue()
     assert time.monotonic() - t < 15.0
-    pid = _pids(out.text, ["alpha"])["alpha"]
+    pid = _pids(out.getvalue(), ["alpha"])["alpha"]
     assert wait_for(lambda: not _alive(pid), 2.0)  # the other node was stopped
 
 
@@ -201,23 +202,9 @@ def test_up_exits_0_when_the_done_node_finishes(tmp_path: Path) -> None:
     )
     spec = load_graph(_write(tmp_path, _bare("alpha") + done))
     spec = replace(spec, transport=replace(spec.transport, port=free_port()))
-    out = _Capture()
-    assert Graph(spec, status=out, env=node_env()).run() == 0, out.text  # type: ignore[arg-type]
-    assert "task is done" in out.text
-
-
-class _Capture:
-    """A text stream that keeps what is written (the status output)."""
-
-    def __init__(self) -> None:
-        self.text = ""
-
-    def write(self, s: str) -> int:
-        self.text += s
-        return len(s)
-
-    def flush(self) -> None:
-        pass
+    out = io.StringIO()
+    assert Graph(spec, status=out, env=node_env()).run() == 0, out.getvalue()
+    assert "task is done" in out.getvalue()
 
 
 def test_up_has_help(capsys: pytest.CaptureFixture[str]) -> None:

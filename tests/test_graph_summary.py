@@ -3,6 +3,7 @@ ends (a done node, SIGINT), and a summary path that cannot be written refused be
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -168,25 +169,13 @@ def test_a_failing_node_is_in_the_summary_with_its_exit(tmp_path: Path) -> None:
     spec = load_graph(path)
     spec = replace(spec, transport=replace(spec.transport, port=free_port()))
     out = tmp_path / "s.json"
-    status = _Capture()
-    assert Graph(spec, status=status, env=node_env(), health=False, summary=out).run() == 1  # type: ignore[arg-type]
+    status = io.StringIO()
+    assert Graph(spec, status=status, env=node_env(), health=False, summary=out).run() == 1
     data = json.loads(out.read_text())
     assert data["exit"] == 1 and "required node teleop exited with status 2" in data["graph"]["reason"]
     teleop = data["nodes"]["teleop"]
     assert teleop["exit"] == 2 and teleop["returncode"] == 2 and "operator" in teleop["error"]
     assert "missing" in data["nodes"]["bare"]
-
-
-class _Capture:
-    def __init__(self) -> None:
-        self.text = ""
-
-    def write(self, s: str) -> int:
-        self.text += s
-        return len(s)
-
-    def flush(self) -> None:
-        pass
 
 
 @pytest.mark.parametrize("where", ["a_dir", "under_a_file", "dev_null_dir"])

@@ -25,18 +25,9 @@ from pathlib import Path
 from typing import TypeVar
 
 import pytest
+from browser_util import CHROMIUM, CHROMIUM_ARGS, playwright_or_skip
 from test_monitor import sample_recording
 
-CHROMIUM = Path(os.environ.get("IMPACT_CHROMIUM", "/usr/bin/chromium"))
-# WebGL through ANGLE on SwiftShader: what a machine without a GPU renders with
-CHROMIUM_ARGS = [
-    "--use-angle=swiftshader",
-    "--use-gl=angle",
-    "--enable-unsafe-swiftshader",
-    "--ignore-gpu-blocklist",
-    "--no-sandbox",
-    "--disable-dev-shm-usage",
-]
 # the recording as the viewer holds it, base64 in the page (a JSON array of a megabyte of numbers is slow)
 SAVE_RECORDING_B64 = """() => {
     const bytes = window._handle.save_recording();
@@ -78,9 +69,7 @@ def _http_ok(url: str) -> bool | None:
 def test_web_viewer_shows_the_monitor_blueprint_in_chromium(tmp_path: Path) -> None:
     pytest.importorskip("rerun")
     pytest.importorskip("pinocchio")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
-    if not CHROMIUM.is_file():
-        pytest.skip(f"chromium is missing: no {CHROMIUM} (apt install chromium, or set IMPACT_CHROMIUM)")
+    sync_api = playwright_or_skip()
     import rerun.chunk as rc
 
     from impact_hal.monitor.blueprint import TIMELINE, Layout, panel_names, stiffness_range_for

@@ -34,16 +34,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 import pytest
+from browser_util import CHROMIUM, CHROMIUM_ARGS, playwright_or_skip
 
-CHROMIUM = Path(os.environ.get("IMPACT_CHROMIUM", "/usr/bin/chromium"))
-CHROMIUM_ARGS = [
-    "--use-angle=swiftshader",
-    "--use-gl=angle",
-    "--enable-unsafe-swiftshader",
-    "--ignore-gpu-blocklist",
-    "--no-sandbox",
-    "--disable-dev-shm-usage",
-]
 REPO = Path(__file__).resolve().parent.parent
 ROBOT = "panda"
 BAND = (3.0, 10.0)  # N: the 2 cm press (~7 N) is within with margin for contact chatter, 5 cm (~12 N) above
@@ -204,9 +196,7 @@ def graph(tmp_path: Path) -> Iterator[Graph]:
 
 
 def test_the_page_teleoperates_the_simulated_robot(graph: Graph, tmp_path: Path) -> None:
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
-    if not CHROMIUM.is_file():
-        pytest.skip(f"chromium is missing: no {CHROMIUM} (apt install chromium, or set IMPACT_CHROMIUM)")
+    sync_api = playwright_or_skip()
     from impact_hal.teleop.webxr import shim_script
     from impact_hal.teleop.webxr.feedback import ForceBand
 

@@ -410,12 +410,11 @@ def _law_step(
         law.f_dot = f_dot
         law.x_err = x_err
         k = law.k_st
-        if not math.isfinite(x_err + f_dot + dt):  # explicit: k_st never depends on a NaN/inf input
-            pass
-        elif x_err > law.x_err_th:  # increase stiffness
-            k = min(law.k_max, k + law.alpha * x_err * dt)
-        elif f_dot > law.f_dot_th:  # decrease stiffness
-            k = max(law.k_min, k - law.alpha * 1e-2 * f_dot * dt)
+        if math.isfinite(x_err + f_dot + dt):  # explicit: k_st never depends on a NaN/inf input
+            if x_err > law.x_err_th:  # increase stiffness
+                k = min(law.k_max, k + law.alpha * x_err * dt)
+            elif f_dot > law.f_dot_th:  # decrease stiffness
+                k = max(law.k_min, k - law.alpha * 1e-2 * f_dot * dt)
     else:
         k = law.k_cmd
         if not (law.k_min <= k <= law.k_max):  # explicit: a NaN or out-of-range command is never applied

@@ -479,8 +479,7 @@ class Node:
         """The default loop: `tick()` every `period` s (deadline-paced), or just wait."""
         period = self.period
         if period is None:
-            while not self._stop.wait(0.5):
-                pass
+            self._stop.wait()
             return
         deadline = time.monotonic()
         while not self._stop.is_set():
