@@ -49,6 +49,7 @@ __all__ = [
     "TargetInbox",
     "TargetLatency",
     "Worker",
+    "add_band_argument",
     "add_common_arguments",
     "check_summary_path",
     "describe_hold",
@@ -74,6 +75,11 @@ def add_common_arguments(parser: argparse.ArgumentParser, *, name: str, config_r
         "--summary", type=Path, default=None, metavar="FILE", help="write the node's run summary (JSON) here at exit"
     )
     add_transport_arguments(parser)
+
+
+def add_band_argument(parser: argparse.ArgumentParser, help: str) -> None:
+    """``--band LOW HIGH``: the force band (N) of the paper's below / within / above gauge."""
+    parser.add_argument("--band", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None, help=help)
 
 
 def setup_logging(level: str, name: str) -> None:

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from impact_hal.errors import ConfigError
-from impact_hal.nodes.common import node_parser, node_transport, run_node
+from impact_hal.nodes.common import add_band_argument, node_parser, node_transport, run_node
 from impact_hal.scene import Scene, build_scene
 from impact_hal.transport import keys
 from impact_hal.transport.messages import (
@@ -238,14 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--serve", action="store_true", help="serve the web viewer")
     p.add_argument("--rate", type=float, default=30.0, help="drawing rate, Hz")
     p.add_argument("--seed", type=int, default=None, help="scene seed (default: the config's, as the controller)")
-    p.add_argument(
-        "--band",
-        type=float,
-        nargs=2,
-        metavar=("LOW", "HIGH"),
-        default=None,
-        help="force band (N) drawn on the force panel (default: the scene's task's gauge band, if any)",
-    )
+    add_band_argument(p, "force band (N) drawn on the force panel (default: the scene's task's gauge band, if any)")
     p.add_argument("--no-band", action="store_true", help="draw no force band")
     return p
 

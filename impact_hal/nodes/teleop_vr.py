@@ -407,7 +407,7 @@ class VRTeleop:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``impact teleop vr`` (the teleop node's, and the page's)."""
-    from impact_hal.nodes.common import add_common_arguments
+    from impact_hal.nodes.common import add_band_argument, add_common_arguments
     from impact_hal.nodes.teleop import add_episode_arguments
 
     add_common_arguments(p, name="teleop", config_required=False)
@@ -425,14 +425,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", default="wrist", help="camera shown in the panel (default wrist; '' for none)")
     p.add_argument("--camera-fps", type=float, default=30.0, help="most panel frames per second (default 30)")
     p.add_argument("--jpeg-quality", type=int, default=75, help="JPEG quality of the panel frames (default 75)")
-    p.add_argument(
-        "--band",
-        type=float,
-        nargs=2,
-        metavar=("LOW", "HIGH"),
-        default=None,
-        help="force gauge band on |F_ext|, N (default: the task operator's gauge band, 12 36)",
-    )
+    add_band_argument(p, "force gauge band on |F_ext|, N (default: the task operator's gauge band, 12 36)")
     add_episode_arguments(p)
     p.add_argument(
         "--screen", choices=("auto", "off"), default="auto", help="the teleop screen in this terminal (default auto)"
