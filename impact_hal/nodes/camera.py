@@ -1,7 +1,12 @@
-"""The camera node: draws a simulated robot's cameras in its own process, from the scene
-snapshots the controller publishes, and publishes the frames.
+"""The camera node: a robot's cameras in their own process, drawn from the scene snapshots the
+controller publishes (simulation) or read from the devices (real hardware), published as frames.
 
-``python -m impact_hal.nodes.camera --config FILE [--cameras wrist back] [--queue N]``
+``python -m impact_hal.nodes.camera --config FILE [--cameras wrist back] [--queue N] [--state-timeout S]``
+
+Which one is decided by what the configured backend can do: a backend that poses a scene from a
+snapshot (`impact_hal.backends.render.renders_snapshots`) is rendered (`CameraNode`); one that
+cannot and whose ``[backend]`` has ``camera_devices`` (the real rig) has its devices opened here
+(`DeviceCameraNode`, below), with the controller run as ``--cameras node`` so that it holds none.
 
 The controller, run with ``--cameras snapshot``, publishes a `SceneSnapshot` on ``snapshot`` at
 each camera instant (``--camera-fps``) instead of rendering; this node keeps its own copy of the
@@ -17,6 +22,24 @@ frame is worth less than a current one. In lockstep the controller waits for the
 waits for the frames of its state (``--frame-wait``), so the queue never grows and no snapshot
 is dropped: the same seed gives the same frames.
 
+Real cameras (`DeviceCameraNode`): the node opens the cameras it serves with the same
+`make_camera` / `CameraDeviceConfig` the FCI robot uses (`FrankaRobot.cameras_without_arm`), each
+read by its reader thread, and publishes every new frame once, as it comes, on ``camera/<name>``
+(a frame still waiting when the next one of its camera comes is replaced and counted,
+``camera.frames_dropped``). A frame carries the robot-clock time of its capture: the node follows
+the controller's ``state`` stream and maps its local ``time.monotonic`` to robot time with the
+maximum of ``stamp - arrival`` over a 2 s window (`impact_hal.nodes.robot_clock.RobotClock`, its
+error bound in docs/real_robot.md). The reader thread stamps the capture with the local clock
+(the `StreamingCamera` clock hook is ``time.monotonic``) and the node maps it to robot time when
+it publishes, with the offset known then. Before the first state, no frame is published: there
+is no robot time to stamp it with, nor a pose for a flange camera. Frames captured before the
+first state arrived are dropped and counted (``camera.frames_before_state``), the wait is logged
+once, and after ``--state-timeout`` s (30; 0 waits forever) without any state the node exits 1.
+A flange-mounted camera's extrinsics come from the TCP pose of the state nearest its capture
+(`StateHistory`; flange = TCP * (F_T_EE * ee_to_tcp)^-1 from the config). A camera that stops
+(``stale_after``) or whose reader fails is counted (``camera.stale``, ``camera.errors``) and shown
+in health.
+
 Frames of 230 kB (240x320 RGB) go through Zenoh's shared memory between processes of one host
 (its transport optimisation moves every payload above 3 kB into a shared pool; on by default
 in our sessions, docs/wire.md) and over the network otherwise, with no setting to change.
@@ -25,27 +48,33 @@ in our sessions, docs/wire.md) and over the network otherwise, with no setting t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from impact_hal.errors import ConfigError, ImpactError
+from impact_hal.config import load_backend
+from impact_hal.errors import ConfigError, DeviceError, ImpactError
 from impact_hal.nodes.common import node_parser, node_transport, run_node
+from impact_hal.nodes.robot_clock import DEFAULT_WINDOW, RobotClock, StateHistory
 from impact_hal.transport import keys
+from impact_hal.transport.messages import RobotObservation, Status
 from impact_hal.transport.node import Node
 from impact_hal.types import CameraFrame, SceneSnapshot
 
 if TYPE_CHECKING:
     from impact_hal.backends.render import SceneRenderer
     from impact_hal.config import ImpactConfig
+    from impact_hal.interfaces import Camera
     from impact_hal.transport.session import TransportConfig
 
-__all__ = ["CameraNode", "build_parser", "main"]
+__all__ = ["CameraNode", "DeviceCameraNode", "build_parser", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -151,6 +180,250 @@ class CameraNode(Node):
         self.renderer.close()
 
 
+def _percentiles_ms(samples: deque[float]) -> dict[str, float | int] | None:
+    times = np.array(samples) * 1e3
+    if not times.size:
+        return None
+    return {
+        "p50_ms": round(float(np.percentile(times, 50)), 3),
+        "p99_ms": round(float(np.percentile(times, 99)), 3),
+        "n": int(times.size),
+    }
+
+
+class DeviceCameraNode(Node):
+    """Reads a real robot's cameras and publishes each frame, stamped in robot time (module
+    docstring). The cameras are built by the backend class's ``cameras_without_arm`` from
+    `config` and connected here (each waits for its first frame); `close` disconnects them."""
+
+    CHECK_PERIOD = 0.2  # s between two checks of the cameras' health and of the state's arrival
+
+    def __init__(
+        self,
+        config: ImpactConfig,
+        cameras: Sequence[str] | None = None,
+        *,
+        name: str = "camera",
+        robot: str | None = None,
+        state_timeout: float = 30.0,
+        window: float = DEFAULT_WINDOW,
+        transport: TransportConfig | None = None,
+        handle_signals: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        if not state_timeout >= 0.0:
+            raise ConfigError(f"--state-timeout: >= 0 s (0: wait forever), got {state_timeout}")
+        build = getattr(load_backend(config.backend.name), "cameras_without_arm", None)
+        if build is None or not config.backend.options.get("camera_devices"):
+            raise ConfigError(
+                f"backend {config.backend.name!r} neither renders scene snapshots nor has [backend] "
+                "camera_devices: this config has no camera a camera node can draw or read"
+            )
+        robot_name = robot or config.robot
+        super().__init__(name, robot_name, transport=transport, handle_signals=handle_signals, **kwargs)
+        self.state_timeout = float(state_timeout)
+        self.clock = RobotClock(window)
+        self.history = StateHistory()
+        self._cv = threading.Condition()
+        self._pending: dict[str, CameraFrame] = {}
+        self.frames_sent: dict[str, int] = {}
+        self.frames_dropped = 0  # replaced before they were published (the publisher fell behind)
+        self.frames_before_state = 0  # captured before the first state: no robot time to stamp them with
+        self.stale = 0  # times a camera went quiet for longer than its stale_after
+        self.errors = 0  # reader failures and failed publications
+        self.failure = ""
+        self._latency: deque[float] = deque(maxlen=RENDER_SAMPLES)  # capture -> put, local s
+        self._bad: dict[str, str] = {}  # camera -> what is wrong with it now
+        self.cams: dict[str, Camera] = {}
+        try:
+            self.cams = dict(
+                build(
+                    config.backend.options,
+                    config.cameras,
+                    names=None if cameras is None else list(cameras),
+                    tcp=self._tcp_at_capture,
+                    clock=time.monotonic,
+                    on_frame=self._on_frame,
+                )
+            )
+            self.frames_sent = dict.fromkeys(self.cams, 0)
+            self._pubs = {c: self.publisher(keys.camera(robot_name, c), CameraFrame) for c in self.cams}
+            self.subscribe(keys.state(robot_name), RobotObservation, self._on_state)
+            for cam in self.cams.values():
+                cam.connect()
+        except BaseException:
+            self._disconnect()
+            self.close()
+            raise
+
+    # -- threads: Zenoh (state), the cameras' readers (frames) ---------------------------------
+
+    def _on_state(self, obs: RobotObservation) -> None:
+        arrival = time.monotonic()
+        self.history.add(obs)  # before the clock: a capture after `synced_at` finds a pose
+        self.clock.observe(obs.stamp, arrival)
+
+    def _tcp_at_capture(self) -> tuple[np.ndarray, float] | None:
+        return self.history.nearest(self.clock.now())
+
+    def _on_frame(self, frame: CameraFrame) -> None:
+        synced_at = self.clock.synced_at
+        if synced_at is None or frame.stamp < synced_at:
+            with self._cv:
+                self.frames_before_state += 1
+            return
+        with self._cv:
+            if frame.name in self._pending:
+                self.frames_dropped += 1
+            self._pending[frame.name] = frame
+            self._cv.notify()
+
+    # -- the node's thread ----------------------------------------------------------------------
+
+    def spin(self) -> None:
+        """Publish each frame as it comes; check the cameras and the state stream between."""
+        start = time.monotonic()
+        next_check = start
+        waiting_logged = False
+        while not self.stopping:
+            with self._cv:
+                if not self._pending:
+                    self._cv.wait(self.CHECK_PERIOD / 2)
+                frames, self._pending = list(self._pending.values()), {}
+            for frame in frames:
+                self._publish(frame)
+            now = time.monotonic()
+            if now < next_check:
+                continue
+            next_check = now + self.CHECK_PERIOD
+            self._check_cameras()
+            if not self.clock.synced:
+                if not waiting_logged:
+                    waiting_logged = True
+                    log.info(
+                        "%s: waiting for the controller's state on %s: no frame is published before it "
+                        "(its robot time stamps them)",
+                        self.name,
+                        keys.state(self.robot),
+                    )
+                if self.state_timeout > 0.0 and now - start > self.state_timeout:
+                    self.failure = (
+                        f"no state on {keys.state(self.robot)} within {self.state_timeout:.0f} s "
+                        "(is the controller running, as --cameras node?)"
+                    )
+                    log.error("%s: %s", self.name, self.failure)
+                    return
+            elif waiting_logged:
+                waiting_logged = False
+                log.info("%s: robot clock offset %.6f s; publishing frames", self.name, self.clock.offset() or 0.0)
+
+    def _publish(self, frame: CameraFrame) -> None:
+        synced_at = self.clock.synced_at
+        stamp = self.clock.to_robot(frame.stamp)
+        if stamp is None or synced_at is None or frame.stamp < synced_at:  # a new clock epoch since the capture
+            with self._cv:
+                self.frames_before_state += 1
+            return
+        try:
+            self._pubs[frame.name].put(dataclasses.replace(frame, stamp=stamp))
+        except ImpactError as exc:
+            self.errors += 1
+            if self.errors in (1, 10, 100) or self.errors % 1000 == 0:
+                log.warning("%s: publishing %s failed: %s (%d errors)", self.name, frame.name, exc, self.errors)
+            return
+        self.frames_sent[frame.name] += 1
+        self._latency.append(time.monotonic() - frame.stamp)
+
+    def _check_cameras(self) -> None:
+        """Read each camera once: a stale one or a failed reader is counted on the change and
+        shown in health until it recovers."""
+        from impact_hal.backends.fci.errors import StaleFrameError  # the devices' own error
+
+        for name, cam in self.cams.items():
+            was = self._bad.get(name)
+            try:
+                cam.read()
+            except DeviceError as exc:
+                what = "stale" if isinstance(exc, StaleFrameError) else "failed"
+                if was is None or not was.startswith(what):
+                    if what == "stale":
+                        self.stale += 1
+                    else:
+                        self.errors += 1
+                    log.warning("%s: camera %s: %s", self.name, name, exc)
+                self._bad[name] = f"{what}: {exc}"
+                continue
+            if was is not None:
+                log.info("%s: camera %s streams again", self.name, name)
+                del self._bad[name]
+
+    # -- reporting ------------------------------------------------------------------------------
+
+    def health_status(self) -> tuple[Status, str]:
+        status, detail = super().health_status()
+        if self.failure:
+            return Status.FAULT, self.failure
+        if self._bad:
+            worst = Status.FAULT if any(v.startswith("failed") for v in self._bad.values()) else Status.DEGRADED
+            return max(status, worst), "; ".join(f"{k} {v}" for k, v in sorted(self._bad.items()))
+        if not self.clock.synced:
+            return max(status, Status.DEGRADED), f"waiting for the state on {keys.state(self.robot)}"
+        age = self.clock.age()
+        if age > 1.0:
+            return max(status, Status.DEGRADED), f"no state for {age:.1f} s: frames keep the last clock offset"
+        return status, detail
+
+    def counters(self) -> dict[str, int]:
+        with self._cv:
+            dropped, before = self.frames_dropped, self.frames_before_state
+        return super().counters() | {
+            "camera.frames_sent": sum(self.frames_sent.values()),
+            "camera.frames_dropped": dropped,
+            "camera.frames_before_state": before,
+            "camera.stale": self.stale,
+            "camera.errors": self.errors,
+            "clock.states": self.clock.samples,
+            "clock.resets": self.clock.resets,
+        }
+
+    def summary(self) -> dict[str, Any]:
+        """The camera part of the run summary (docs/processes.md, "Run summaries")."""
+        offset = self.clock.offset()
+        return {
+            "camera": {
+                "cameras": list(self.cams),
+                "source": "devices",
+                "frames_sent": dict(self.frames_sent),
+                "frames_dropped": self.frames_dropped,
+                "frames_before_state": self.frames_before_state,
+                "stale": self.stale,
+                "errors": self.errors,
+                "latency": _percentiles_ms(self._latency),  # capture to put, on this host's clock
+                "clock": {
+                    "offset_s": None if offset is None else round(offset, 6),
+                    "window_s": self.clock.window,
+                    "states": self.clock.samples,
+                    "resets": self.clock.resets,
+                },
+            }
+        }
+
+    def run(self) -> int:
+        code = super().run()
+        return code or (1 if self.failure else 0)
+
+    def on_stop(self) -> None:
+        self._disconnect()
+
+    def _disconnect(self) -> None:
+        for name, cam in self.cams.items():
+            if cam.is_connected:
+                try:
+                    cam.disconnect()
+                except Exception as exc:
+                    log.warning("%s: closing camera %s: %s", self.name, name, exc)
+
+
 # ---------------------------------------------------------------------------- command line
 
 
@@ -159,19 +432,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", default=None, help="robot name (default: the config's)")
     p.add_argument("--cameras", nargs="+", default=None, help="cameras to draw (default: all of the config's)")
     p.add_argument("--queue", type=int, default=2, help="snapshots waiting at most; older ones are dropped")
+    p.add_argument(
+        "--state-timeout",
+        type=float,
+        default=30.0,
+        help="real cameras: s to wait for the controller's first state before exiting 1 (0: forever)",
+    )
     return p
 
 
-def _build(args: argparse.Namespace, config: ImpactConfig) -> CameraNode:
-    from impact_hal.backends.render import SceneRenderer
+def _build(args: argparse.Namespace, config: ImpactConfig) -> CameraNode | DeviceCameraNode:
+    from impact_hal.backends.render import SceneRenderer, renders_snapshots
 
     known = [c.name for c in config.cameras]
     if args.cameras is not None:
         unknown = [c for c in args.cameras if c not in known]
         if unknown:
             raise ConfigError(f"--cameras: {unknown} not in the config; its cameras: {known}")
+        if len(set(args.cameras)) != len(args.cameras):
+            raise ConfigError(f"--cameras: each camera once, got {args.cameras}")
     if not known:
         raise ConfigError(f"{args.config}: the config has no cameras to draw")
+    if not renders_snapshots(config):  # the real rig: read the devices here
+        return DeviceCameraNode(
+            config,
+            args.cameras,
+            name=args.name,
+            robot=args.robot,
+            state_timeout=args.state_timeout,
+            transport=node_transport(config, args),
+            handle_signals=True,
+        )
     renderer = SceneRenderer(config, args.cameras)
     try:
         return CameraNode(

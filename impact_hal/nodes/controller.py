@@ -12,7 +12,9 @@
   error, target age, fault bits; `diagnostics_rate` Hz and at once whenever holding starts or
   ends), the cameras (``--cameras inline``: ``camera/<name>``, `CameraFrame`, `camera_fps`,
   cameras staggered; ``--cameras snapshot``, simulation only: ``snapshot``, a `SceneSnapshot`
-  per camera instant, which camera nodes render), ``health`` and,
+  per camera instant, which camera nodes render; ``--cameras node``: camera nodes own the
+  cameras, so in simulation as ``snapshot``, and on hardware (a backend without snapshots) the
+  robot is built with no camera, no device is opened here and no frame is sent), ``health`` and,
   in simulation where a task runs in the scene, ``task`` (`TaskState`: erased fraction and ink,
   plug insertion, the task's success check; `task_rate` Hz of backend time, 10 by
   default, and once more at stop; a real robot publishes none).
@@ -118,7 +120,7 @@ REJECTION_FAULTS: dict[str, Fault] = {
 }
 
 
-CAMERA_MODES = ("inline", "snapshot")
+CAMERA_MODES = ("inline", "snapshot", "node")
 
 
 @dataclass(frozen=True)
@@ -129,7 +131,8 @@ class ControllerOptions:
     state_rate: float = 250.0  # Hz of backend time; at most the control rate
     diagnostics_rate: float = 50.0  # Hz
     camera_fps: float = 30.0  # per camera; 0 = no frames
-    cameras: str = "inline"  # inline: read / render the cameras here; snapshot: scene snapshots for camera nodes
+    cameras: str = "inline"  # inline: read / render the cameras here; snapshot: scene snapshots for camera nodes;
+    # node: camera nodes own the cameras (snapshot in simulation; on hardware no camera in this process)
     camera_wait: float = 30.0  # lockstep + snapshot: wall s to wait for a camera node before the first tick
     target_timeout: float | None = None  # s of the clock in use; None: the config's, else 0.1
     period: float = 0.02  # s, lockstep policy period
@@ -258,6 +261,14 @@ class ControllerNode(Node):
     # ------------------------------------------------------------------ setup
 
     def _setup(self, config: ImpactConfig, opts: ControllerOptions, robot: Robot | None) -> None:
+        # --cameras node: a simulator is drawn from snapshots; hardware cameras belong to the camera node
+        self._camera_mode = opts.cameras
+        if opts.cameras == "node":
+            from impact_hal.backends.render import renders_snapshots
+
+            self._camera_mode = "snapshot" if renders_snapshots(config) else "none"
+            if robot is None and self._camera_mode == "none":
+                robot = create_robot(_without_cameras(config))
         self.robot = robot if robot is not None else create_robot(config)
         self.robot.connect()
         self.simulated = self.robot.scene is not None
@@ -285,7 +296,7 @@ class ControllerNode(Node):
         self._state_pub = self.publisher(keys.state(robot_name), RobotObservation, qos=qos("state"))
         self._diag_pub = self.publisher(keys.diagnostics(robot_name), ControllerDiagnostics, qos=qos("diagnostics"))
         self._edge_health_pub = self.publisher(keys.health(robot_name), Health)
-        self._snapshots = opts.cameras == "snapshot" and opts.camera_fps > 0.0
+        self._snapshots = self._camera_mode == "snapshot" and opts.camera_fps > 0.0
         self._snap_pub = None
         self.snapshots_sent = 0
         self._expected_cams: tuple[str, ...] = ()  # lockstep: cameras whose frames a boundary waits for
@@ -306,7 +317,7 @@ class ControllerNode(Node):
             cams = []
             self._cams = _CameraSchedule(["snapshot"], opts.camera_fps, self.robot.now())
         else:
-            cams = list(self.robot.cameras) if opts.camera_fps > 0.0 else []
+            cams = list(self.robot.cameras) if opts.camera_fps > 0.0 and self._camera_mode != "none" else []
             for cam in cams:  # the first read sets up a renderer (an EGL context: 100s of ms): not in the loop
                 with contextlib.suppress(ImpactError):  # a real camera may have no frame yet
                     self.robot.cameras[cam].read()
@@ -784,6 +795,12 @@ class ControllerNode(Node):
                 log.exception("%s: disconnecting the robot failed", self.name)
 
 
+def _without_cameras(config: ImpactConfig) -> ImpactConfig:
+    """`config` with no camera and no camera device: the robot of ``--cameras node`` on hardware."""
+    options = {k: v for k, v in config.backend.options.items() if k != "camera_devices"}
+    return dataclasses.replace(config, cameras=(), backend=dataclasses.replace(config.backend, options=options))
+
+
 def _scene_task(robot: Robot) -> tuple[str, Any] | None:
     """(name, `TaskSpec`) of the registered task that runs in `robot`'s scene, or None."""
     from impact_hal.tasks import TASKS
@@ -822,7 +839,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=CAMERA_MODES,
         default=d.cameras,
         help="inline: render / read the cameras in this process; snapshot: publish scene snapshots at "
-        "--camera-fps for camera nodes (python -m impact_hal.nodes.camera) to render",
+        "--camera-fps for camera nodes (python -m impact_hal.nodes.camera) to render; node: camera nodes own "
+        "the cameras (snapshot in simulation; on hardware this process opens no camera)",
     )
     p.add_argument(
         "--camera-wait",

@@ -4,7 +4,8 @@ back camera, OpenCV), both `StreamingCamera`s over a `FrameSource`.
 A reader thread grabs frames as they come and keeps only the newest, stamped on arrival with the
 robot clock when one is given (else ``time.monotonic``); `read()` returns it at once, so reading
 never blocks the control loop. `read()` raises `StaleFrameError` when no frame came for
-`stale_after` s, and re-raises a failure of the reader thread.
+`stale_after` s, and re-raises a failure of the reader thread. `on_frame`, when given, is called
+with every new frame on the reader thread (a camera node publishes each frame once, as it comes).
 
 Intrinsics: from the device where it knows them (the RealSense colour stream profile), else from
 the config (fx, fy, cx, cy), else from a nominal field of view. Extrinsics (the camera pose in the
@@ -21,7 +22,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any, Protocol
 
@@ -45,6 +46,7 @@ __all__ = [
     "StreamingCamera",
     "SyntheticSource",
     "UVCCamera",
+    "build_cameras",
     "intrinsics_from_fov",
     "make_camera",
 ]
@@ -91,6 +93,7 @@ class StreamingCamera(Camera):
         clock: Callable[[], float] = time.monotonic,
         stale_after: float = 1.0,
         first_frame_timeout: float = 5.0,
+        on_frame: Callable[[CameraFrame], None] | None = None,
     ) -> None:
         super().__init__()
         if mount not in MOUNTS:
@@ -107,6 +110,7 @@ class StreamingCamera(Camera):
         self._clock = clock
         self._stale_after = stale_after
         self._first_timeout = first_frame_timeout
+        self._on_frame = on_frame
         self._k = np.eye(3)
         self._latest: tuple[CameraFrame, float] | None = None
         self._error: BaseException | None = None
@@ -186,10 +190,16 @@ class StreamingCamera(Camera):
                 self.dropped += 1
                 log.debug("camera %s: dropped a %s %s frame", s.name, rgb.shape, rgb.dtype)
                 continue
-            frame = CameraFrame(s.name, rgb, self._k, self._extrinsics(), self._clock())
+            stamp = self._clock()  # first: the pose read next is at least as new as the stamp
+            frame = CameraFrame(s.name, rgb, self._k, self._extrinsics(), stamp)
             self._latest = (frame, time.monotonic())
             self.frames += 1
             self._first.set()
+            if self._on_frame is not None:
+                try:
+                    self._on_frame(frame)
+                except Exception:  # a failing consumer must not stop the reader
+                    log.exception("camera %s: on_frame failed", s.name)
 
 
 # -- devices ------------------------------------------------------------------------------------
@@ -419,6 +429,7 @@ def make_camera(
     *,
     kinematics: KinematicsSource | None,
     clock: Callable[[], float],
+    on_frame: Callable[[CameraFrame], None] | None = None,
 ) -> StreamingCamera:
     """Build the camera `cfg.kind` names (not connected)."""
     return CAMERA_KINDS[cfg.kind](
@@ -432,4 +443,42 @@ def make_camera(
         clock=clock,
         stale_after=cfg.stale_after,
         first_frame_timeout=cfg.first_frame_timeout,
+        on_frame=on_frame,
     )
+
+
+def build_cameras(
+    specs: Sequence[CameraSpec],
+    devices: Mapping[str, Mapping[str, Any]],
+    *,
+    kinematics: KinematicsSource | None,
+    clock: Callable[[], float],
+    names: Sequence[str] | None = None,
+    on_frame: Callable[[CameraFrame], None] | None = None,
+    where: str = "the real robot",
+) -> dict[str, StreamingCamera]:
+    """The cameras of ``[cameras]`` (`specs`) from their ``camera_devices`` tables, built and not
+    connected; only `names` of them when given. Every camera of ``[cameras]`` needs a device table
+    and every table a camera (one error line naming what to add or remove, `where` says whose)."""
+    known = [s.name for s in specs]
+    extra = sorted(set(devices) - set(known))
+    if extra:
+        raise ConfigError(f"camera_devices has {extra}, which are not in [cameras] ({known})")
+    if names is not None:
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise ConfigError(f"no camera {unknown} in [cameras]; its cameras: {known}")
+    cams: dict[str, StreamingCamera] = {}
+    for spec in specs:
+        if spec.name not in devices:
+            kinds = " | ".join(f'"{k}"' for k in CAMERA_KINDS)
+            raise ConfigError(
+                f"camera {spec.name!r} of [cameras] has no device on {where}: "
+                f"add camera_devices.{spec.name} = {{ kind = {kinds}, ... }} to [backend], "
+                f"or remove [cameras.{spec.name}]"
+            )
+        cfg = CameraDeviceConfig.from_table(spec.name, devices[spec.name])
+        if names is not None and spec.name not in names:
+            continue
+        cams[spec.name] = make_camera(spec, cfg, kinematics=kinematics, clock=clock, on_frame=on_frame)
+    return cams

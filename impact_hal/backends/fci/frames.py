@@ -20,7 +20,9 @@ __all__ = [
     "ToolKinematics",
     "column_major",
     "cross3",
+    "flange_to_tcp",
     "from_column_major",
+    "inverse_transform",
     "parse_transform",
     "shift_torque",
 ]
@@ -44,6 +46,21 @@ def parse_transform(value: Any, where: str = "transform") -> np.ndarray:
             raise ValueError(f"{where}: contains NaN or inf")
         return geometry.transform(arr[:3], geometry.quat_to_matrix(geometry.quat_normalize(arr[3:])))
     raise ValueError(f"{where}: expected [x, y, z, qx, qy, qz, qw] or a 4x4 matrix, got shape {arr.shape}")
+
+
+def inverse_transform(t: np.ndarray) -> np.ndarray:
+    """The inverse of a rigid 4x4 transform (R^T, -R^T p), exact where `np.linalg.inv` rounds."""
+    r, p = t[:3, :3], t[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = r.T
+    out[:3, 3] = -r.T @ p
+    return out
+
+
+def flange_to_tcp(f_t_ee: np.ndarray, ee_to_tcp: np.ndarray) -> np.ndarray:
+    """The TCP in the flange frame, ``F_T_EE * EE_T_TCP``: the TCP the arm reports
+    (`impact_hal.backends.fci.arm`, "One TCP")."""
+    return np.asarray(f_t_ee, dtype=np.float64) @ np.asarray(ee_to_tcp, dtype=np.float64)
 
 
 def from_column_major(values: Sequence[float], rows: int, cols: int) -> np.ndarray:
@@ -85,6 +102,15 @@ class ToolKinematics:
         """A static stand-in (bench use without an arm): EE = K = TCP."""
         tcp = o_t_flange @ f_t_tcp
         return cls(o_t_flange, tcp, tcp, tcp, 0.0)
+
+    @classmethod
+    def from_tcp(cls, o_t_tcp: np.ndarray, f_t_ee: np.ndarray, ee_to_tcp: np.ndarray, stamp: float) -> ToolKinematics:
+        """The frames of an arm whose TCP is at `o_t_tcp` (what the wire's `ArmState.tcp_pose`
+        says), away from the arm: flange = TCP * (F_T_EE * EE_T_TCP)^-1, EE = flange * F_T_EE,
+        and K = EE (Desk's default EE_T_K; only the robot's state knows another one)."""
+        o_t_f = np.asarray(o_t_tcp, dtype=np.float64) @ inverse_transform(flange_to_tcp(f_t_ee, ee_to_tcp))
+        o_t_ee = o_t_f @ f_t_ee
+        return cls(o_t_f, o_t_ee, o_t_ee, np.asarray(o_t_tcp, dtype=np.float64).copy(), float(stamp))
 
 
 KinematicsSource = Callable[[], ToolKinematics | None]

@@ -5,6 +5,10 @@ parts are chosen by name from the `GRIPPERS` and `FT_SENSORS` tables and, per ca
 `CAMERA_KINDS`. Gripper, F/T and cameras stamp with the arm's robot clock and read the arm's
 latest kinematics (flange pose for the F/T sensor and a flange-mounted camera).
 
+`FrankaRobot.cameras_without_arm` builds the same cameras from a ``[backend]`` table without the
+arm, for a camera node in its own process: it places a flange-mounted camera from the TCP pose
+the controller publishes, and the controller then runs with no camera (``--cameras node``).
+
 Threads vs the GIL: pylibfranka holds the GIL while it blocks (readOnce waits up to 1 ms per tick),
 so the Franka Hand runs in its own process (`gripper_isolation`), and the Net F/T is read in the
 control thread by draining its socket (`netft_background = false`) so F_ext is fresh every tick.
@@ -12,10 +16,13 @@ control thread by draining its socket (`netft_background = false`) so F_ext is f
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
+
+import numpy as np
 
 from impact_hal.backends.fci.arm import (
     DEFAULT_COLLISION_LOWER_FORCE,
@@ -24,14 +31,15 @@ from impact_hal.backends.fci.arm import (
     DEFAULT_COLLISION_UPPER_TORQUE,
     FrankaArm,
 )
-from impact_hal.backends.fci.cameras import CAMERA_KINDS, CameraDeviceConfig, StreamingCamera, make_camera
+from impact_hal.backends.fci.cameras import StreamingCamera, build_cameras
+from impact_hal.backends.fci.frames import KinematicsSource, ToolKinematics, parse_transform
 from impact_hal.backends.fci.franka_hand import FRANKA_HAND_SPEC, FrankaHandGripper
 from impact_hal.backends.fci.netft import RDT_PORT, NetFTSensor
 from impact_hal.backends.fci.robotiq import ROBOTIQ_2F85_SPEC, Robotiq2F85Gripper
 from impact_hal.backends.fci.wrench import FrankaExternalWrench
 from impact_hal.errors import ConfigError
 from impact_hal.interfaces import ForceTorqueSensor, Gripper, Robot
-from impact_hal.types import CameraSpec, GripperSpec
+from impact_hal.types import CameraFrame, CameraSpec, GripperSpec
 
 __all__ = ["FT_SENSORS", "GRIPPERS", "FrankaRobot", "GripperChoice", "PartOptions"]
 
@@ -205,22 +213,59 @@ class FrankaRobot(Robot):
     def _cameras_from(
         specs: Sequence[CameraSpec], devices: Mapping[str, Mapping[str, Any]], arm: FrankaArm
     ) -> dict[str, StreamingCamera]:
-        names = [s.name for s in specs]
-        extra = sorted(set(devices) - set(names))
-        if extra:
-            raise ConfigError(f"camera_devices has {extra}, which are not in [cameras] ({names})")
-        cams: dict[str, StreamingCamera] = {}
-        for spec in specs:
-            if spec.name not in devices:
-                kinds = " | ".join(f'"{k}"' for k in CAMERA_KINDS)
-                raise ConfigError(
-                    f"camera {spec.name!r} of [cameras] has no device on the real robot (Franka at {arm.ip}): "
-                    f"add camera_devices.{spec.name} = {{ kind = {kinds}, ... }} to [backend], "
-                    f"or remove [cameras.{spec.name}]"
-                )
-            cfg = CameraDeviceConfig.from_table(spec.name, devices[spec.name])
-            cams[spec.name] = make_camera(spec, cfg, kinematics=arm.tool_kinematics, clock=arm.clock)
-        return cams
+        where = f"the real robot (Franka at {arm.ip})"
+        return build_cameras(specs, devices, kinematics=arm.tool_kinematics, clock=arm.clock, where=where)
+
+    @classmethod
+    def cameras_without_arm(
+        cls,
+        options: Mapping[str, Any],
+        specs: Sequence[CameraSpec],
+        *,
+        tcp: Callable[[], tuple[np.ndarray, float] | None],
+        names: Sequence[str] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        on_frame: Callable[[CameraFrame], None] | None = None,
+    ) -> dict[str, StreamingCamera]:
+        """The cameras of the ``[backend]`` table `options` (`names` of ``[cameras]``, default all),
+        built as `FrankaRobot` builds them but without the arm (not connected): for a camera node.
+
+        `tcp` returns the TCP pose (4x4, base frame) and its robot-time stamp to place a
+        flange-mounted camera with at capture, or None while there is none (the frame then carries
+        the camera's pose in the flange frame). The flange is ``TCP * (F_T_EE * ee_to_tcp)^-1`` with
+        `f_t_ee` and `ee_to_tcp` from `options`: a flange camera needs `f_t_ee`, the F_T_EE the
+        controller checks the robot against at connect, since only the robot knows it otherwise.
+        """
+        where = "the real robot (camera node)"
+        devices = options.get("camera_devices") or {}
+        try:
+            ee_to_tcp = parse_transform(options.get("ee_to_tcp", IDENTITY_POSE), "ee_to_tcp")
+            raw = options.get("f_t_ee")
+            f_t_ee = None if raw is None else parse_transform(raw, "f_t_ee")
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        flange = sorted(
+            n
+            for n, table in devices.items()
+            if (names is None or n in names) and isinstance(table, Mapping) and table.get("mount") == "flange"
+        )
+        if flange and f_t_ee is None:
+            raise ConfigError(
+                f"camera(s) {flange} are flange-mounted: a camera node places them from the TCP pose of the state, "
+                "and needs f_t_ee in [backend] (the F_T_EE Desk reports; the controller refuses a robot that "
+                "reports another) to find the flange from it"
+            )
+
+        def kinematics() -> ToolKinematics | None:
+            got = tcp()
+            if got is None or f_t_ee is None:
+                return None
+            return ToolKinematics.from_tcp(got[0], f_t_ee, ee_to_tcp, got[1])
+
+        source: KinematicsSource = kinematics
+        return build_cameras(
+            specs, devices, kinematics=source, clock=clock, names=names, on_frame=on_frame, where=where
+        )
 
     def recover(self) -> None:
         """Clear a reflex on the arm (``automatic_error_recovery``); see `FrankaArm.recover`."""
