@@ -5,10 +5,13 @@ same-run references they are compared with.
 
 - ``graph``: the MuJoCo wipe scene in real time, two 240x320 cameras at ``--fps`` (30), the
   scripted demo operator at 50 Hz, for ``--seconds`` of backend time, run with ``impact up
-  --summary-json`` twice: the cameras drawn by a camera node from the controller's scene
-  snapshots (``snapshot``), and drawn in the controller process (``inline``, how it was). Per
-  run: the controller's tick p50 / p99 / max, the target latency split (p99 of publish -> taken
-  by the loop), frames sent, snapshots dropped by the camera node, the state loss. Beside them,
+  --summary-json`` three times: the cameras drawn by a camera node from the controller's scene
+  snapshots (``snapshot``; the node at its default background priority), the same with the
+  camera node at normal priority (``snapshot_normal_priority``), and drawn in the controller
+  process (``inline``, how it was). Per run: the controller's tick p50 / p99 / max, the target
+  latency split (p50 / p99 of each leg; ``publish_to_received``: sent -> decoded by the
+  controller's subscriber, ``publish_to_taken``: -> taken by the 1 kHz loop, which adds the wait
+  for the next tick), frames sent, snapshots dropped by the camera node, the state loss. Beside them,
   in the same run, ``impact bench control``'s in-loop tick p99 (``bench/control.py``: the same
   controller with nothing else in its process), and the ratio.
 - ``record``: ``impact record`` of one wipe episode (the whole episode, ~26 s of backend time, or
@@ -45,14 +48,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skip-record", action="store_true", help="leave out the impact record runs")
 
 
-def _graph(mode: str, seconds: float, fps: float) -> str:
+MODES = {"snapshot": ("snapshot", None), "snapshot_normal_priority": ("snapshot", "normal"), "inline": ("inline", None)}
+
+
+def _graph(mode: str, seconds: float, fps: float, priority: str | None = None) -> str:
     env = '{ MUJOCO_GL = "egl", PYOPENGL_PLATFORM = "egl" }'
+    priority_args = f', "--priority", "{priority}"' if priority else ""
     camera = (
         f"""
 [[node]]
 name = "camera"
 module = "impact_hal.nodes.camera"
-args = ["--config", "{WIPE}"]
+args = ["--config", "{WIPE}"{priority_args}]
 required = true
 env = {env}
 """
@@ -82,10 +89,11 @@ required = false
 """
 
 
-def _run_graph(mode: str, seconds: float, fps: float, tmp: Path) -> dict[str, Any]:
-    graph = tmp / f"{mode}.toml"
-    graph.write_text(_graph(mode, seconds, fps))
-    out = tmp / f"{mode}.json"
+def _run_graph(name: str, seconds: float, fps: float, tmp: Path) -> dict[str, Any]:
+    mode, priority = MODES[name]
+    graph = tmp / f"{name}.toml"
+    graph.write_text(_graph(mode, seconds, fps, priority))
+    out = tmp / f"{name}.json"
     from impact_hal.transport.session import free_port
 
     cmd = [sys.executable, "-m", "impact_hal.cli", "up", str(graph), "--zenoh-port", str(free_port()), "--no-status"]
@@ -106,7 +114,7 @@ def _run_graph(mode: str, seconds: float, fps: float, tmp: Path) -> dict[str, An
         "tick_p99_us": ctrl.get("tick_p99_us"),
         "tick_max_us": ctrl.get("tick_max_us"),
         "overruns": ctrl.get("overruns"),
-        "transport_p99_us": {k: v.get("p99_us") for k, v in lat.items()},
+        "transport_us": {k: {q: v.get(q) for q in ("p50_us", "p99_us", "n")} for k, v in lat.items()},
         "state_lost": ctrl.get("state", {}).get("lost"),
         "controller_camera": ctrl.get("camera"),
         "teleop_state_lost": nodes.get("teleop", {}).get("state", {}).get("lost"),
@@ -161,7 +169,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="impact-bench-cameras-") as d:
         tmp = Path(d)
         if not args.skip_graph:
-            graph = {mode: _run_graph(mode, args.seconds, args.fps, tmp) for mode in ("snapshot", "inline")}
+            graph = {name: _run_graph(name, args.seconds, args.fps, tmp) for name in MODES}
             ref = _bench_control(min(args.seconds, 10.0))
             out["graph"] = graph
             out["bench_control"] = ref

@@ -235,3 +235,30 @@ def test_graph_transport_security_reaches_every_node(tmp_path: Path) -> None:
     assert ENV_SECURITY in env and "s3cret-Pass" not in env[ENV_SECURITY]  # the file's path, never the password
     assert TransportConfig().with_env(env) == spec.transport
     assert ENV_SECURITY not in transport_env(parse_graph({"node": [{"name": "a", "module": "m"}]}).transport)
+
+
+def test_nodes_run_in_the_graphs_session_each_in_its_own_process_group(tmp_path: Path) -> None:
+    """Linux shares CPU time between sessions (autogroup) before priorities: a background node
+    only yields to the controller when both are in one session, so `impact up` keeps its nodes
+    in its own session; each node still gets its own process group (signals reach it alone)."""
+    pytest.importorskip("zenoh")
+    from dataclasses import replace
+
+    from impact_hal.nodes.graph import Graph
+    from impact_hal.transport.session import free_port
+
+    out_file = tmp_path / "ids.txt"
+    probe = tmp_path / "probe.py"
+    probe.write_text(
+        "import os\n"
+        "ids = (os.getpid(), os.getpgid(0), os.getsid(0))\n"
+        f"open({str(out_file)!r}, 'w').write(' '.join(map(str, ids)))\n"
+    )
+    node = f'[[node]]\nname = "probe"\ncommand = ["{{python}}", "{probe}"]\nexit_graph_on_done = true\n'
+    spec = load_graph(_write(tmp_path, node))
+    spec = replace(spec, transport=replace(spec.transport, port=free_port()))
+    out = io.StringIO()
+    assert Graph(spec, status=out, env=node_env()).run() == 0, out.getvalue()
+    pid, pgid, sid = (int(x) for x in out_file.read_text().split())
+    assert pgid == pid  # its own group
+    assert sid == os.getsid(0)  # our session

@@ -61,7 +61,7 @@ import numpy as np
 
 from impact_hal.config import load_backend
 from impact_hal.errors import ConfigError, DeviceError, ImpactError
-from impact_hal.nodes.common import node_parser, node_transport, run_node
+from impact_hal.nodes.common import node_parser, node_transport, run_node, set_priority
 from impact_hal.nodes.robot_clock import DEFAULT_WINDOW, RobotClock, StateHistory
 from impact_hal.transport import keys
 from impact_hal.transport.messages import RobotObservation, Status
@@ -428,7 +428,7 @@ class DeviceCameraNode(Node):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = node_parser("camera", __doc__)
+    p = node_parser("camera", __doc__, priority=None)
     p.add_argument("--robot", default=None, help="robot name (default: the config's)")
     p.add_argument("--cameras", nargs="+", default=None, help="cameras to draw (default: all of the config's)")
     p.add_argument("--queue", type=int, default=2, help="snapshots waiting at most; older ones are dropped")
@@ -453,7 +453,11 @@ def _build(args: argparse.Namespace, config: ImpactConfig) -> CameraNode | Devic
             raise ConfigError(f"--cameras: each camera once, got {args.cameras}")
     if not known:
         raise ConfigError(f"{args.config}: the config has no cameras to draw")
-    if not renders_snapshots(config):  # the real rig: read the devices here
+    renders = renders_snapshots(config)
+    # Rendering must never delay the control loop: by default it only gets the CPU time the
+    # other nodes leave. Real cameras stamp frames as they come, so their readers keep normal time.
+    set_priority(args.priority or ("background" if renders else "normal"), args.name)
+    if not renders:  # the real rig: read the devices here
         return DeviceCameraNode(
             config,
             args.cameras,

@@ -58,6 +58,7 @@ __all__ = [
     "node_summary",
     "node_transport",
     "run_node",
+    "set_priority",
     "setup_logging",
     "summary_paths",
     "write_summary",
@@ -66,15 +67,51 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
-def add_common_arguments(parser: argparse.ArgumentParser, *, name: str, config_required: bool = True) -> None:
-    """``--config``, ``--name``, ``--log-level``, ``--summary`` and the transport flags of every node."""
+PRIORITIES = ("normal", "background")
+
+
+def add_common_arguments(
+    parser: argparse.ArgumentParser, *, name: str, config_required: bool = True, priority: str | None = "normal"
+) -> None:
+    """``--config``, ``--name``, ``--log-level``, ``--summary``, ``--priority`` and the transport
+    flags of every node (`priority` None: the node chooses once it knows its work, `set_priority`)."""
     parser.add_argument("--config", required=config_required, help="TOML config (robot, backend, [transport], ...)")
     parser.add_argument("--name", default=name, help=f"node name (health and liveliness; default {name})")
     parser.add_argument("--log-level", default=os.environ.get("IMPACT_LOG_LEVEL", "INFO"), help="logging level")
     parser.add_argument(
         "--summary", type=Path, default=None, metavar="FILE", help="write the node's run summary (JSON) here at exit"
     )
+    parser.add_argument(
+        "--priority",
+        choices=PRIORITIES,
+        default=priority,
+        help=f"CPU priority of the whole process (default: {priority or 'chosen by the node'}); background: it "
+        "runs only on CPU time that the other nodes leave",
+    )
     add_transport_arguments(parser)
+
+
+def set_priority(priority: str, node: str = "") -> str:
+    """Set this process's CPU priority (logged under `node`); returns what was applied.
+
+    ``background`` is for work that must never delay the control loop (rendering): Linux's
+    SCHED_IDLE (else the highest nice, 19) on this thread, which every thread started later
+    inherits, so call it before the Zenoh session or a GL context exists. Lowering a priority
+    needs no privilege. SCHED_IDLE ranks below the other tasks of the same autogroup only
+    (Linux groups processes by session): `impact up` starts its nodes in its own session
+    for that reason (`impact_hal.nodes.graph`)."""
+    if priority not in PRIORITIES:
+        raise ConfigError(f"--priority must be one of {list(PRIORITIES)}, got {priority!r}")
+    if priority == "normal":
+        return ""
+    applied = "nice 19"
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        applied = "SCHED_IDLE"
+    except (AttributeError, OSError):  # not Linux
+        os.nice(19 - os.nice(0))
+    log.info("%s: priority %s (%s)", node or "this process", priority, applied)
+    return applied
 
 
 def add_band_argument(parser: argparse.ArgumentParser, help: str) -> None:
@@ -108,13 +145,15 @@ class RunnableNode(Protocol):
 NodeBuilder = Callable[[argparse.Namespace, ImpactConfig], RunnableNode]
 
 
-def node_parser(node: str, doc: str | None, *, config_required: bool = False) -> argparse.ArgumentParser:
+def node_parser(
+    node: str, doc: str | None, *, config_required: bool = False, priority: str | None = "normal"
+) -> argparse.ArgumentParser:
     """The parser of ``python -m impact_hal.nodes.<node>``: the first paragraph of the module
     docstring `doc` as description, and the options every node has (`add_common_arguments`)."""
     parser = argparse.ArgumentParser(
         prog=f"python -m impact_hal.nodes.{node}", description=(doc or "").split("\n\n")[0]
     )
-    add_common_arguments(parser, name=node, config_required=config_required)
+    add_common_arguments(parser, name=node, config_required=config_required, priority=priority)
     return parser
 
 
@@ -139,6 +178,8 @@ def run_node(
     except ConfigError as exc:
         log.error("%s", exc)
         return EXIT_BAD_INPUT
+    if args.priority is not None:  # before build: the threads it starts inherit it
+        set_priority(args.priority, args.name)
     try:
         node = build(args, load_node_config(args.config))
     except bad_input as exc:

@@ -321,7 +321,10 @@ class Graph:
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
-            start_new_session=True,
+            # Its own process group (signals go to the node and its children, not to us), but in
+            # our session: Linux groups the CPU share by session (autogroup), and only within one
+            # group does a --priority background node (the renderer) yield to the controller.
+            process_group=0,
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
         )
         assert popen.stdout is not None

@@ -436,8 +436,10 @@ def build_spec(
         _add_scene_body(spec, body)
     _add_environment(spec, scene)
     _set_options(spec, float(control_period), substeps)
-    width = max([640, *(c.width for c in cameras)])
-    height = max([480, *(c.height for c in cameras)])
+    # The offscreen buffer just fits the largest camera: every frame clears the whole buffer, and
+    # at 640x480 for 320x240 cameras that cost ~10% of a frame on llvmpipe (same pixels, tested).
+    width = max((c.width for c in cameras), default=640)
+    height = max((c.height for c in cameras), default=480)
     spec.visual.global_.offwidth = width
     spec.visual.global_.offheight = height
     return spec
