@@ -412,3 +412,26 @@ kind = "synthetic"
         assert match in run.stderr and "Traceback" not in run.stderr, (args, run.stderr)
         if "invalid choice" not in match:  # a node's own check: one error line (argparse prints its usage)
             assert sum(" ERROR " in ln for ln in run.stderr.splitlines()) == 1, (args, run.stderr)
+
+
+def test_sim_seconds_counts_from_the_start_on_a_robot_whose_clock_is_not_at_zero(port: int) -> None:
+    """The FCI fake's robot clock starts at 12.345 s: --sim-seconds 0.2 runs 0.2 s of it (~200
+    ticks), not a single tick because robot time is already past 0.2 s."""
+    from impact_hal.nodes.controller import ControllerNode, ControllerOptions
+
+    fake.serve(IP, realtime=True, franka_hand=False)
+    cfg = fci_config(f_t_ee=[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    options = ControllerOptions(cameras="node", tuning=False, progress=0.0, sim_seconds=0.2)
+    ctrl = ControllerNode(cfg, options, transport=TransportConfig(port=port))
+    start = ctrl.now()
+    assert start > 12.0
+    codes: list[int] = []
+    runner = threading.Thread(target=lambda: codes.append(ctrl.run()), daemon=True)
+    runner.start()
+    runner.join(10.0)
+    if runner.is_alive():
+        ctrl.stop()
+        runner.join(5.0)
+    assert codes == [0]
+    assert 180 <= ctrl.loop.ticks <= 220, ctrl.loop.ticks
+    assert 0.2 - 1e-6 <= ctrl.loop.last_state.stamp + ctrl.dt - start <= 0.22  # type: ignore[union-attr]

@@ -138,7 +138,7 @@ class ControllerOptions:
     period: float = 0.02  # s, lockstep policy period
     lockstep_timeout: float = 2.0  # wall s to wait for a period's target (0 = forever)
     start_timeout: float = 0.0  # wall s to wait for the first target in lockstep (0 = forever)
-    sim_seconds: float = 0.0  # stop after this much backend time (0 = until signalled)
+    sim_seconds: float = 0.0  # stop after this much backend time from the start (0 = until signalled)
     seed: int | None = None  # scene seed for the reset (default: the config's)
     summary: Path | None = None  # write the run summary (JSON) here at exit
     tuning: bool = True  # LoopTuning on the loop thread: timer slack, GIL switch interval, quiet GC
@@ -447,8 +447,8 @@ class ControllerNode(Node):
             task = self._task_state(now)
             if task is not None and self.worker is not None:
                 self.worker.post(lambda: self._task_pub.put(task()))  # type: ignore[union-attr]
-        stop_at = self.options.sim_seconds
-        if stop_at and now + 1e-9 >= stop_at:
+        run_for = self.options.sim_seconds  # of backend time since the start: a robot's clock is not at 0 then
+        if run_for and now + 1e-9 >= self._sim0 + run_for:
             self.stop()
         tuning = self._tuning
         if tuning is not None:
@@ -853,7 +853,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--period", type=float, default=d.period, help="lockstep: policy period, s (20 ms = 20 ticks)")
     p.add_argument("--lockstep-timeout", type=float, default=d.lockstep_timeout, help="lockstep: wall s per target")
     p.add_argument("--start-timeout", type=float, default=d.start_timeout, help="lockstep: wall s for the first")
-    p.add_argument("--sim-seconds", type=float, default=d.sim_seconds, help="stop after this backend time (0: never)")
+    p.add_argument(
+        "--sim-seconds",
+        type=float,
+        default=d.sim_seconds,
+        help="stop after this backend time from the start (0: never)",
+    )
     p.add_argument("--seed", type=int, default=None, help="scene seed of the reset (default: the config's)")
     p.add_argument(
         "--rt-priority", type=int, default=d.rt_priority, help="SCHED_FIFO priority of the loop thread (0: none)"
