@@ -49,8 +49,9 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from impact_hal.eval.rollout import POLICY_RATE_HZ, EpisodeStats, SuccessPoll, policy_gains, policy_result, policy_task
+from impact_hal.eval.rollout import POLICY_RATE_HZ, SuccessPoll, policy_gains, policy_result, policy_task
 from impact_hal.nodes.controller import ControllerNode, ControllerOptions
+from impact_hal.tasks.episode import EpisodeStats
 from impact_hal.transport import keys
 from impact_hal.transport.keys import QoS
 from impact_hal.transport.session import ENV_CONNECT, ENV_LISTEN, ENV_MODE, ENV_PORT, TransportConfig, free_port

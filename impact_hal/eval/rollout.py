@@ -8,7 +8,8 @@ cameras, asks the policy for the next target and hands it to the 1 kHz loop, exa
 policy node does over Zenoh, but in one process so that it runs in lockstep at simulation speed.
 `impact_hal.eval.graph` runs the same episode with the policy node in its own process over
 Zenoh (``impact eval --graph``); the pieces both share live here (`policy_gains`,
-`SuccessPoll`, `EpisodeStats`, `policy_result`), so that the two give the same result.
+`SuccessPoll`, `policy_result`; the statistics are the tasks' `EpisodeStats`, the result
+`EpisodeResult.of`, as for a scripted episode), so that the two give the same result.
 
 An episode ends when the task's success check holds (polled at 10 Hz of sim time, on a policy
 step, after the step's read and before its compute: the board is clean and the eraser back,
@@ -19,7 +20,6 @@ so the outcome is "success" or "timeout".
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -27,17 +27,14 @@ from impact_hal.errors import ConfigError
 
 if TYPE_CHECKING:
     from impact_hal.config import ControllerConfig, SafetyConfig
-    from impact_hal.control import CartesianImpedanceController
     from impact_hal.interfaces import Robot
     from impact_hal.learning.policy import ImpACTPolicy
-    from impact_hal.tasks.episode import EpisodeResult, TickObserver
+    from impact_hal.tasks.episode import EpisodeResult, EpisodeStats, TickObserver
     from impact_hal.tasks.registry import TaskSpec
-    from impact_hal.types import Wrench
 
 __all__ = [
     "POLICY_LAWS",
     "POLICY_RATE_HZ",
-    "EpisodeStats",
     "SuccessPoll",
     "policy_gains",
     "policy_result",
@@ -90,28 +87,6 @@ class SuccessPoll:
         return True
 
 
-class EpisodeStats:
-    """A tick observer's running statistics of an episode: peak |F_ext|, the mean |F_ext| over
-    contact ticks (above `tasks.episode.CONTACT_FORCE`) and the highest k_st applied."""
-
-    def __init__(self) -> None:
-        from impact_hal.tasks.episode import CONTACT_FORCE
-
-        self.contact_force = CONTACT_FORCE
-        self.peak = self.force_sum = self.k_max = 0.0
-        self.contact_ticks = 0
-
-    def tick(self, controller: CartesianImpedanceController, wrench: Wrench | None) -> None:
-        if wrench is not None:
-            f = wrench.force
-            mag = math.sqrt(float(f @ f))
-            self.peak = max(self.peak, mag)
-            if mag > self.contact_force:
-                self.force_sum += mag
-                self.contact_ticks += 1
-        self.k_max = max(self.k_max, controller.k_st)
-
-
 def policy_result(
     robot: Robot,
     task: str,
@@ -125,31 +100,22 @@ def policy_result(
     polls: int,
     safety_rejections: int,
 ) -> EpisodeResult:
-    """The `EpisodeResult` of a policy rollout, with the task state read from `robot` now."""
+    """The `EpisodeResult` of a policy rollout: a policy presses no button, so its outcome is
+    "success" or "timeout", nothing is recorded and there is no clutch."""
     from impact_hal.tasks.episode import EpisodeResult
 
-    final = dict(robot.task_state())
-    erased, inserted, depth = (final.get(k) for k in ("erased_fraction", "plug_inserted", "insertion_depth"))
-    return EpisodeResult(
-        task=task,
-        law=law,
-        seed=int(seed),
+    return EpisodeResult.of(
+        robot,
+        task,
+        law,
+        seed,
         success=success,
         outcome="success" if success else "timeout",
-        duration=ticks * robot.control_period,
+        ticks=ticks,
         wall_time=wall_time,
-        erased_fraction=None if erased is None else float(erased),
-        inserted=None if inserted is None else bool(inserted),
-        insertion_depth=None if depth is None else float(depth),
-        peak_force=stats.peak,
-        mean_contact_force=stats.force_sum / stats.contact_ticks if stats.contact_ticks else 0.0,
-        k_st_max=stats.k_max,
-        polls=int(polls),
-        recorded_polls=0,
-        engagements=0,
-        reclutches=0,
-        safety_rejections=int(safety_rejections),
-        task_state=final,
+        stats=stats,
+        polls=polls,
+        safety_rejections=safety_rejections,
     )
 
 
@@ -183,6 +149,8 @@ def run_policy_episode(
     period = 1.0 / rate
     stats = {"next": robot.now(), "polls": 0, "errors": 0}
     poll = SuccessPoll(robot.now())
+    from impact_hal.tasks.episode import EpisodeStats
+
     acc = EpisodeStats()
     done = {"success": False}
     loop: ControlLoop | None = None

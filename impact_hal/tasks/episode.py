@@ -25,7 +25,7 @@ from impact_hal.tasks.registry import TASKS, get_task
 from impact_hal.teleop.clutch import OPENXR_TO_ROBOT, ClutchConfig, ClutchMapper, ClutchOutput
 from impact_hal.types import ArmState, ImpedanceTarget, TeleopSample, Wrench
 
-__all__ = ["DEFAULT_RATE_HZ", "EpisodeResult", "PollRecord", "run_episode"]
+__all__ = ["CONTACT_FORCE", "DEFAULT_RATE_HZ", "EpisodeResult", "EpisodeStats", "PollRecord", "run_episode"]
 
 DEFAULT_RATE_HZ = 50.0
 # after each control tick: (controller, the state it computed on, the F_ext it saw)
@@ -71,6 +71,73 @@ class EpisodeResult:
         """The scalar fields, for tables and JSON."""
         return {k: v for k, v in self.__dict__.items() if k != "task_state"}
 
+    @classmethod
+    def of(
+        cls,
+        robot: Robot,
+        task: str,
+        law: str,
+        seed: int,
+        *,
+        success: bool,
+        outcome: str,
+        ticks: int,
+        wall_time: float,
+        stats: EpisodeStats,
+        polls: int,
+        safety_rejections: int,
+        recorded_polls: int = 0,
+        engagements: int = 0,
+        reclutches: int = 0,
+    ) -> EpisodeResult:
+        """The result of an episode that just ended on `robot` (its task state read now): the one
+        constructor of scripted (`run_episode`) and policy rollouts (`impact_hal.eval`)."""
+        final = dict(robot.task_state())
+        erased, inserted, depth = (final.get(k) for k in ("erased_fraction", "plug_inserted", "insertion_depth"))
+        return cls(
+            task=task,
+            law=law,
+            seed=int(seed),
+            success=bool(success),
+            outcome=outcome,
+            duration=ticks * robot.control_period,
+            wall_time=wall_time,
+            erased_fraction=None if erased is None else float(erased),
+            inserted=None if inserted is None else bool(inserted),
+            insertion_depth=None if depth is None else float(depth),
+            peak_force=stats.peak,
+            mean_contact_force=stats.force_sum / stats.contact_ticks if stats.contact_ticks else 0.0,
+            k_st_max=stats.k_max,
+            polls=int(polls),
+            recorded_polls=int(recorded_polls),
+            engagements=int(engagements),
+            reclutches=int(reclutches),
+            safety_rejections=int(safety_rejections),
+            task_state=final,
+        )
+
+
+class EpisodeStats:
+    """Running statistics of an episode, one `tick` per control tick: peak |F_ext|, the mean
+    |F_ext| over contact ticks (above `CONTACT_FORCE`) and the highest k_st applied."""
+
+    def __init__(self) -> None:
+        self.peak = self.force_sum = self.k_max = 0.0
+        self.contact_ticks = 0
+
+    def tick(self, controller: CartesianImpedanceController, wrench: Wrench | None) -> None:
+        if wrench is not None:
+            f = wrench.force
+            mag = math.sqrt(float(f @ f))
+            if mag > self.peak:
+                self.peak = mag
+            if mag > CONTACT_FORCE:
+                self.force_sum += mag
+                self.contact_ticks += 1
+        k = controller.k_st
+        if k > self.k_max:
+            self.k_max = k
+
 
 class _Episode:
     """The loop's target provider and tick hook for one episode: polls the operator every
@@ -93,8 +160,8 @@ class _Episode:
         self.next_poll = start
         self.loop: ControlLoop | None = None
         self.outcome = "timeout"
-        self.polls = self.recorded = self.contact_ticks = 0
-        self.peak = self.force_sum = self.k_max = 0.0
+        self.polls = self.recorded = 0
+        self.stats = EpisodeStats()
 
     def provide(self, state: ArmState) -> ImpedanceTarget | None:
         if state.stamp + 1e-9 < self.next_poll:
@@ -119,14 +186,7 @@ class _Episode:
 
     def tick(self, n: int, state: ArmState, tau: np.ndarray) -> None:
         wrench = self.loop.last_wrench if self.loop is not None else None
-        if wrench is not None:
-            f = wrench.force
-            mag = math.sqrt(float(f @ f))
-            self.peak = max(self.peak, mag)
-            if mag > CONTACT_FORCE:
-                self.force_sum += mag
-                self.contact_ticks += 1
-        self.k_max = max(self.k_max, self.controller.k_st)
+        self.stats.tick(self.controller, wrench)
         if self.on_tick is not None:
             self.on_tick(self.controller, state, wrench)
 
@@ -183,26 +243,19 @@ def run_episode(
         wall = time.perf_counter() - wall
     finally:
         operator.disconnect()
-    final = dict(robot.task_state())
-    erased, inserted, depth = (final.get(k) for k in ("erased_fraction", "plug_inserted", "insertion_depth"))
-    return EpisodeResult(
-        task=task,
-        law=controller_law_name,
-        seed=int(seed),
+    return EpisodeResult.of(
+        robot,
+        task,
+        controller_law_name,
+        seed,
         success=run.outcome in ("retain", "discard") and bool(spec.success(robot, scene)),
         outcome=run.outcome,
-        duration=ticks * robot.control_period,
+        ticks=ticks,
         wall_time=wall,
-        erased_fraction=None if erased is None else float(erased),
-        inserted=None if inserted is None else bool(inserted),
-        insertion_depth=None if depth is None else float(depth),
-        peak_force=run.peak,
-        mean_contact_force=run.force_sum / run.contact_ticks if run.contact_ticks else 0.0,
-        k_st_max=run.k_max,
+        stats=run.stats,
         polls=run.polls,
+        safety_rejections=controller.counters.targets_rejected,
         recorded_polls=run.recorded,
         engagements=mapper.engagements,
         reclutches=int(getattr(operator, "reclutches", 0)),
-        safety_rejections=int(controller.counters.targets_rejected),
-        task_state=final,
     )
