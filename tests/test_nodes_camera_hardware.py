@@ -43,6 +43,9 @@ WRIST_POSE = [0.07, 0.0, 0.05, 0.0, 0.0, 0.7071068, 0.7071068]
 BACK = {"kind": "synthetic", "position": [-0.05, 0.41, 0.56], "look_at": [0.45, 0.0, 0.05]}
 DEVICES = {"wrist": {"kind": "synthetic", "mount": "flange", "pose": WRIST_POSE}, "back": BACK}
 STAMP_BOUND = 2e-3  # s: a frame's robot stamp is at most this early and 0.1 ms late (robot_clock's bound)
+# s: the least delay of ~250 states through a real controller process; a few tenths of a ms on a
+# quiet machine (printed), up to ~10 ms with two CPU hogs beside the test
+LIVE_DELAY_BOUND = 0.02
 
 
 def fci_config(**options: Any) -> ImpactConfig:
@@ -234,9 +237,10 @@ def test_frames_carry_robot_time_and_the_flange_camera_follows_the_tcp(port: int
         assert abs(published[i] - seen) < 1e-6  # the pose of a published state, composed as the config says
         np.testing.assert_allclose(tcp_seen, _tcp_at(published[i]), atol=1e-9)
         lags.append(f.stamp - published[i])
-        # the newest state at capture: none newer had been put (<= 3 ms after its stamp) 20 ms before it
+        # the newest state at capture: none newer had been put 0.1 s before it (on a quiet machine
+        # 20 ms holds; a loaded one, as CI's two test workers, can hold a state back for longer)
         if i + 1 < len(published):
-            assert published[i + 1] > f.stamp - 0.02, (f.stamp, published[i], published[i + 1])
+            assert published[i + 1] > f.stamp - 0.1, (f.stamp, published[i], published[i + 1])
         xs.append(f.extrinsics[0, 3])
     # not from the future, and typically a state period old (250 Hz, up to 3 ms delay)
     assert min(lags) > -STAMP_BOUND and np.median(lags) < 6e-3, np.percentile(lags, [0, 50, 100])
@@ -301,7 +305,13 @@ def test_controller_with_cameras_node_opens_no_camera_and_the_node_stamps_in_its
     probe = Node("probe", ROBOT, transport=tp, health_period=None)
     states: list[tuple[float, np.ndarray]] = []
     frames: list[CameraFrame] = []
-    probe.subscribe(keys.state(ROBOT), RobotObservation, lambda o: states.append((o.stamp, o.arm.tcp_pose.matrix())))
+    sent: list[tuple[float, float]] = []  # (robot stamp, the controller's CLOCK_MONOTONIC when it encoded)
+
+    def on_state(o: RobotObservation, header: Any) -> None:
+        states.append((o.stamp, o.arm.tcp_pose.matrix()))
+        sent.append((o.stamp, header.sent_ns * 1e-9))
+
+    probe.subscribe(keys.state(ROBOT), RobotObservation, on_state, with_header=True)
     probe.subscribe(keys.cameras_all(ROBOT), CameraFrame, frames.append)
     cam_runner = threading.Thread(target=node.run, daemon=True)
     cam_runner.start()
@@ -311,8 +321,8 @@ def test_controller_with_cameras_node_opens_no_camera_and_the_node_stamps_in_its
         assert wait_for(lambda: node._pubs["wrist"].matched(), 5.0)
         ctrl_runner.start()  # the fake's readOnce paces robot time to the wall clock
         assert wait_for(lambda: len(frames) >= 100 and len(states) >= 250, 10.0)
-        arm = ctrl.robot.arm  # type: ignore[attr-defined]
-        offset_error = node.clock.offset() - (arm.clock() - time.monotonic())  # type: ignore[operator]
+        now = time.monotonic()
+        estimate = node.clock.offset()
     finally:
         ctrl.stop()
         ctrl_runner.join(10.0)
@@ -320,17 +330,24 @@ def test_controller_with_cameras_node_opens_no_camera_and_the_node_stamps_in_its
         cam_runner.join(10.0)
         probe.close()
     assert codes == [0]
-    # the controller's own robot clock (the latest readOnce's time + monotonic since) is the truth here
-    assert -STAMP_BOUND <= offset_error <= 1e-3, offset_error
-    print(f"robot clock offset error vs the controller's arm clock {offset_error * 1e3:+.3f} ms")
+    # Each state left the controller at `sent` (same host, same clock) and arrived later, so the
+    # node's estimate (max of stamp - arrival over its window) is at most the max of stamp - sent
+    # over the same window, and below it by no more than the least delay of that window. This
+    # holds however the fake's robot clock moves (it slips behind the wall clock when the loop
+    # runs late, which a real robot's does not).
+    bound = max(stamp - t for stamp, t in sent if t >= now - node.clock.window)
+    assert bound - LIVE_DELAY_BOUND <= estimate <= bound + 1e-3, (estimate, bound)  # type: ignore[operator]
+    print(f"robot clock offset {(estimate - bound) * 1e3:+.3f} ms from the least-delayed state's")  # type: ignore[operator]
     summary = ctrl.summary()
     assert summary["camera"]["mode"] == "node" and summary["camera"]["errors"] == 0
     assert "camera/wrist.tx" not in summary["counters"]  # the controller sent no frame
     assert node.frames_sent["wrist"] > 40 and node.frames_sent["back"] > 40
     stamps = np.array([s for s, _ in states])
     assert stamps[0] > 12.0  # the fake's robot clock starts at 12.345 s, not at this host's monotonic
-    for f in frames:  # in the fake's robot time: after the first state, before the last (+ the stop)
-        assert stamps[0] - STAMP_BOUND <= f.stamp <= stamps[-1] + 0.1
+    offsets = [stamp - t for stamp, t in sent]
+    slip = max(offsets) - min(offsets)  # how far the fake's robot clock fell behind the wall clock
+    for f in frames:  # in the fake's robot time: after the first state, before the last (+ the stop, the slip)
+        assert stamps[0] - STAMP_BOUND <= f.stamp <= stamps[-1] + 0.1 + slip
     for name in ("wrist", "back"):
         assert np.all(np.diff([f.stamp for f in frames if f.name == name]) > 0.0)
     ee_t_tcp = parse_transform(EE_TO_TCP)

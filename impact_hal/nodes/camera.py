@@ -81,6 +81,18 @@ log = logging.getLogger(__name__)
 RENDER_SAMPLES = 4096  # render times kept for the summary's percentiles
 
 
+def _percentiles_ms(samples: deque[float]) -> dict[str, float | int] | None:
+    """p50 / p99 (ms) and the count of durations in seconds; None without any."""
+    times = np.array(samples) * 1e3
+    if not times.size:
+        return None
+    return {
+        "p50_ms": round(float(np.percentile(times, 50)), 3),
+        "p99_ms": round(float(np.percentile(times, 99)), 3),
+        "n": int(times.size),
+    }
+
+
 class CameraNode(Node):
     """Renders `renderer`'s cameras for every snapshot of `robot` and publishes the frames."""
 
@@ -155,16 +167,7 @@ class CameraNode(Node):
 
     def summary(self) -> dict[str, Any]:
         """The camera part of the run summary (docs/processes.md, "Run summaries")."""
-        times = np.array(self._render_s) * 1e3
-        render = (
-            {
-                "p50_ms": round(float(np.percentile(times, 50)), 2),
-                "p99_ms": round(float(np.percentile(times, 99)), 2),
-                "n": int(times.size),
-            }
-            if times.size
-            else None
-        )
+        render = _percentiles_ms(self._render_s)
         return {
             "camera": {
                 "cameras": list(self.renderer.cameras),
@@ -178,17 +181,6 @@ class CameraNode(Node):
 
     def on_stop(self) -> None:
         self.renderer.close()
-
-
-def _percentiles_ms(samples: deque[float]) -> dict[str, float | int] | None:
-    times = np.array(samples) * 1e3
-    if not times.size:
-        return None
-    return {
-        "p50_ms": round(float(np.percentile(times, 50)), 3),
-        "p99_ms": round(float(np.percentile(times, 99)), 3),
-        "n": int(times.size),
-    }
 
 
 class DeviceCameraNode(Node):
