@@ -6,6 +6,7 @@ line."""
 from __future__ import annotations
 
 import hashlib
+import os
 import subprocess
 import sys
 import threading
@@ -109,7 +110,7 @@ def _frames_of_a_lockstep_run(tmp_path: Path) -> tuple[list[tuple[str, float, st
     probe.subscribe(keys.cameras_all(ROBOT), CameraFrame, on_frame)
     try:
         with node_procs(tmp_path, port) as start:
-            start("camera", "--config", WIPE)
+            cam = start("camera", "--config", WIPE)
             ctrl = start(
                 "controller",
                 "--config",
@@ -125,6 +126,8 @@ def _frames_of_a_lockstep_run(tmp_path: Path) -> tuple[list[tuple[str, float, st
             )
             start("teleop", "--config", WIPE, "--operator", "demo", "--rate", "50", "--lockstep")
             assert ctrl.proc.wait(120.0) == 0, ctrl.output()[-3000:]
+            if hasattr(os, "SCHED_IDLE"):  # a rendering camera node yields the CPU to the controller
+                assert os.sched_getscheduler(cam.proc.pid) == os.SCHED_IDLE
             summary = ctrl.last_json()
             assert wait_for(lambda: len(frames) >= 2 * summary["camera"]["snapshots_sent"], 10.0)
     finally:

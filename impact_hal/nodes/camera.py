@@ -448,7 +448,8 @@ def _build(args: argparse.Namespace, config: ImpactConfig) -> CameraNode | Devic
     renders = renders_snapshots(config)
     # Rendering must never delay the control loop: by default it only gets the CPU time the
     # other nodes leave. Real cameras stamp frames as they come, so their readers keep normal time.
-    set_priority(args.priority or ("background" if renders else "normal"), args.name)
+    if args.priority is None:  # not given: run_node left it to this node
+        set_priority("background" if renders else "normal", args.name)
     if not renders:  # the real rig: read the devices here
         return DeviceCameraNode(
             config,
