@@ -6,6 +6,7 @@ opens no camera; bad input is one line."""
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import threading
@@ -452,3 +453,31 @@ def test_sim_seconds_counts_from_the_start_on_a_robot_whose_clock_is_not_at_zero
     assert codes == [0]
     assert 180 <= ctrl.loop.ticks <= 220, ctrl.loop.ticks
     assert 0.2 - 1e-6 <= ctrl.loop.last_state.stamp + ctrl.dt - start <= 0.22  # type: ignore[union-attr]
+
+
+def test_a_cameras_stamps_only_increase_when_the_offset_estimate_falls(port: int) -> None:
+    """The window's best sample ages out and the estimate drops by 5 ms between two captures
+    1 ms apart: the second frame is stamped just after the first, not 4 ms before it."""
+    node = DeviceCameraNode(fci_config(), transport=TransportConfig(port=port), health_period=None)
+    sent: list[CameraFrame] = []
+
+    class _Pub:
+        def put(self, frame: CameraFrame) -> None:
+            sent.append(frame)
+
+    try:
+        node._pubs = {name: _Pub() for name in node.cams}  # type: ignore[misc]
+        frame = node.cams["back"].read()
+        t = time.monotonic()
+        node.clock.observe(100.0, t - 0.001)  # offset 100 - (t - 1 ms)
+        node._publish(dataclasses.replace(frame, stamp=t))
+        # 3 s later: the first sample left the window, and the only one in it is 6 ms lower
+        node.clock.observe(103.0 - 0.005, t + 3.0)
+        assert node.clock.offset() == pytest.approx(100.0 - 0.005 - t, abs=1e-6)
+        node._publish(dataclasses.replace(frame, stamp=t + 0.001))  # captured 1 ms after the first
+    finally:
+        node.stop()
+        node.close()
+    assert [f.name for f in sent] == ["back", "back"]
+    assert sent[1].stamp > sent[0].stamp
+    assert node.stamps_held == 1 and node.counters()["camera.stamps_held"] == 1

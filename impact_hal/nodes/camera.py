@@ -38,7 +38,9 @@ once, and after ``--state-timeout`` s (30; 0 waits forever) without any state th
 A flange-mounted camera's extrinsics come from the TCP pose of the state nearest its capture
 (`StateHistory`; flange = TCP * (F_T_EE * ee_to_tcp)^-1 from the config). A camera that stops
 (``stale_after``) or whose reader fails is counted (``camera.stale``, ``camera.errors``) and shown
-in health.
+in health. A camera's stamps only increase: when the offset estimate falls between two captures
+by more than their spacing (its best sample left the window), the later frame is stamped 1 us
+after the earlier one (counted, ``camera.stamps_held``).
 
 Frames of 230 kB (240x320 RGB) go through Zenoh's shared memory between processes of one host
 (its transport optimisation moves every payload above 3 kB into a shared pool; on by default
@@ -223,6 +225,9 @@ class DeviceCameraNode(Node):
         self.frames_before_state = 0  # captured before the first state: no robot time to stamp them with
         self.stale = 0  # times a camera went quiet for longer than its stale_after
         self.errors = 0  # reader failures and failed publications
+        self.stamps_held = 0  # stamps moved up to keep a camera's stamps increasing (_publish)
+        self._last_stamp: dict[str, float] = {}  # per camera, the last stamp published
+        self._epoch = 0  # the clock's resets when _last_stamp was filled
         self.failure = ""
         self._latency: deque[float] = deque(maxlen=RENDER_SAMPLES)  # capture -> put, local s
         self._bad: dict[str, str] = {}  # camera -> what is wrong with it now
@@ -316,6 +321,16 @@ class DeviceCameraNode(Node):
             with self._cv:
                 self.frames_before_state += 1
             return
+        if self.clock.resets != self._epoch:  # a restarted controller: stamps start again
+            self._epoch = self.clock.resets
+            self._last_stamp.clear()
+        last = self._last_stamp.get(frame.name)
+        if last is not None and stamp <= last:
+            # The offset estimate fell (its best sample left the window) by more than the time
+            # between two captures: keep the capture order, a camera's stamps only increase.
+            stamp = last + 1e-6
+            self.stamps_held += 1
+        self._last_stamp[frame.name] = stamp
         try:
             self._pubs[frame.name].put(dataclasses.replace(frame, stamp=stamp))
         except ImpactError as exc:
@@ -374,6 +389,7 @@ class DeviceCameraNode(Node):
             "camera.frames_before_state": before,
             "camera.stale": self.stale,
             "camera.errors": self.errors,
+            "camera.stamps_held": self.stamps_held,
             "clock.states": self.clock.samples,
             "clock.resets": self.clock.resets,
         }
@@ -390,6 +406,7 @@ class DeviceCameraNode(Node):
                 "frames_before_state": self.frames_before_state,
                 "stale": self.stale,
                 "errors": self.errors,
+                "stamps_held": self.stamps_held,
                 "latency": _percentiles_ms(self._latency),  # capture to put, on this host's clock
                 "clock": {
                     "offset_s": None if offset is None else round(offset, 6),
