@@ -206,7 +206,10 @@ def _ws(dev: WebXRTeleop, path: str, token: str = "s3cret", origin: str | None =
 
     headers = {"Origin": origin} if origin is not None else None
     return connect(
-        f"wss://127.0.0.1:{dev.port}{path}?token={token}", ssl=_client_ssl(), additional_headers=headers, open_timeout=30
+        f"wss://127.0.0.1:{dev.port}{path}?token={token}",
+        ssl=_client_ssl(),
+        additional_headers=headers,
+        open_timeout=30,
     )
 
 
